@@ -1,0 +1,48 @@
+"""Differentiable multi-view geometry on kornia: cameras, warping, epipolar search ranges.
+
+Example:
+    >>> from cvptools.geometry import Camera, warp_to_reference, residual_search_range
+"""
+
+from cvptools.geometry.camera import DEPTH_EPS, Camera, crop_intrinsics, scale_intrinsics
+from cvptools.geometry.epipolar import (
+    EpipolarGeometry,
+    SearchRange,
+    depth_at_source_pixel,
+    epipolar_geometry,
+    residual_search_range,
+)
+from cvptools.geometry.sampling import (
+    depth_interval_for_pixel_shift,
+    epipolar_segment_length,
+    num_depth_planes,
+    plan_pyramid,
+    pyramid_sizes,
+)
+from cvptools.geometry.warping import (
+    plane_sweep_homographies,
+    project_reference_rays,
+    relative_projection,
+    warp_to_reference,
+)
+
+__all__ = [
+    "DEPTH_EPS",
+    "Camera",
+    "EpipolarGeometry",
+    "SearchRange",
+    "crop_intrinsics",
+    "depth_at_source_pixel",
+    "depth_interval_for_pixel_shift",
+    "epipolar_geometry",
+    "epipolar_segment_length",
+    "num_depth_planes",
+    "plan_pyramid",
+    "plane_sweep_homographies",
+    "project_reference_rays",
+    "pyramid_sizes",
+    "relative_projection",
+    "residual_search_range",
+    "scale_intrinsics",
+    "warp_to_reference",
+]

@@ -1,0 +1,329 @@
+"""Batched pinhole cameras with the package's half-pixel resizing rule.
+
+Conventions (DESIGN.md section 3): pixel centres are integers, extrinsics are 4x4
+world-to-camera matrices with OpenCV axes (x right, y down, z forward), depth is z along the
+optical axis in the scene's unit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from kornia.geometry.camera.perspective import project_points, unproject_points
+from kornia.geometry.linalg import inverse_transformation, transform_points
+from kornia.utils import create_meshgrid
+
+from cvptools._validation import check_finite, check_shape, check_tensor
+
+__all__ = ["Camera", "scale_intrinsics", "crop_intrinsics", "DEPTH_EPS"]
+
+#: Points with camera-frame depth at or below this value count as behind the camera.
+DEPTH_EPS = 1e-6
+
+
+def scale_intrinsics(intrinsics: torch.Tensor, factor: float | Sequence[float]) -> torch.Tensor:
+    """Rescale intrinsics for an image resized by ``factor`` (the package's one rescaling rule).
+
+    A resize by ``s`` maps pixel coordinate ``c`` to ``s (c + 0.5) - 0.5`` (pixel centres at
+    integers, pixel ``u`` covering ``[u - 0.5, u + 0.5]``), so ``fx' = s fx`` and
+    ``cx' = s (cx + 0.5) - 0.5``; likewise for y. This is what bilinear resizing with
+    ``align_corners=False`` and 2x2 average pooling do. kornia's ``scale_intrinsics`` and
+    ``PinholeCamera.scale`` use ``cx' = s cx`` (kornia issue 4263): off by ``(s - 1) / 2`` px.
+
+    Args:
+        intrinsics: camera matrices ``(..., 3, 3)``.
+        factor: one scale for both axes, or ``(sx, sy)``; each > 0.
+
+    Returns:
+        The rescaled intrinsics ``(..., 3, 3)``, same dtype and device.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 79.5], [0, 100.0, 63.5], [0, 0, 1]])
+        >>> scale_intrinsics(K, 0.5)[:2]
+        tensor([[50.0000,  0.0000, 39.5000],
+                [ 0.0000, 50.0000, 31.5000]])
+    """
+    check_shape(intrinsics, "intrinsics", ("...", 3, 3))
+    if isinstance(factor, (int, float)):
+        sx = sy = float(factor)
+    else:
+        if len(factor) != 2:
+            raise ValueError(f"factor must be a number or (sx, sy), got {factor!r}")
+        sx, sy = (float(f) for f in factor)
+    if not (sx > 0 and sy > 0) or not all(map(torch.isfinite, torch.tensor([sx, sy]))):
+        raise ValueError(f"factor must be finite and > 0, got {factor!r}")
+    out = intrinsics.clone()
+    out[..., 0, :] = intrinsics[..., 0, :] * sx
+    out[..., 1, :] = intrinsics[..., 1, :] * sy
+    # The half-pixel term, applied to the homogeneous row so it holds for any K[2] = (0, 0, 1).
+    out[..., 0, 2] = out[..., 0, 2] + 0.5 * (sx - 1.0) * intrinsics[..., 2, 2]
+    out[..., 1, 2] = out[..., 1, 2] + 0.5 * (sy - 1.0) * intrinsics[..., 2, 2]
+    return out
+
+
+def crop_intrinsics(intrinsics: torch.Tensor, top: float, left: float) -> torch.Tensor:
+    """Shift the principal point for a crop whose first kept pixel is ``(left, top)``.
+
+    Args:
+        intrinsics: ``(..., 3, 3)``.
+        top: first kept row (px).
+        left: first kept column (px).
+
+    Returns:
+        ``(..., 3, 3)`` with ``cx' = cx - left``, ``cy' = cy - top``.
+    """
+    check_shape(intrinsics, "intrinsics", ("...", 3, 3))
+    out = intrinsics.clone()
+    out[..., 0, 2] = intrinsics[..., 0, 2] - left * intrinsics[..., 2, 2]
+    out[..., 1, 2] = intrinsics[..., 1, 2] - top * intrinsics[..., 2, 2]
+    return out
+
+
+class Camera:
+    """Pinhole cameras batched over any leading dimensions, e.g. ``(B,)`` or ``(B, V)``.
+
+    Args:
+        intrinsics: ``(..., 3, 3)`` camera matrices ``K`` (pixels), last row ``(0, 0, 1)``.
+        extrinsics: ``(..., 4, 4)`` world-to-camera matrices ``[R | t]`` (OpenCV axes).
+        height: image height ``H`` in pixels the intrinsics refer to.
+        width: image width ``W`` in pixels.
+
+    Raises:
+        ValueError: on wrong shapes, mismatched batch shapes or devices, non-finite values or
+            a singular ``K``.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 79.5], [0, 100.0, 63.5], [0, 0, 1]])
+        >>> cam = Camera(K[None], torch.eye(4)[None], 128, 160)
+        >>> pix, z = cam.project(torch.tensor([[[0.0, 0.0, 500.0]]]))
+        >>> pix
+        tensor([[[79.5000, 63.5000]]])
+    """
+
+    def __init__(
+        self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, height: int, width: int
+    ) -> None:
+        check_shape(intrinsics, "intrinsics", ("...", 3, 3))
+        check_shape(extrinsics, "extrinsics", ("...", 4, 4))
+        if intrinsics.shape[:-2] != extrinsics.shape[:-2]:
+            raise ValueError(
+                f"intrinsics batch shape {tuple(intrinsics.shape[:-2])} differs from "
+                f"extrinsics batch shape {tuple(extrinsics.shape[:-2])}"
+            )
+        if intrinsics.device != extrinsics.device:
+            raise ValueError(
+                f"intrinsics on {intrinsics.device} but extrinsics on {extrinsics.device}"
+            )
+        if intrinsics.dtype != extrinsics.dtype:
+            raise ValueError(
+                f"intrinsics dtype {intrinsics.dtype} differs from extrinsics {extrinsics.dtype}"
+            )
+        check_finite(intrinsics, "intrinsics")
+        check_finite(extrinsics, "extrinsics")
+        if int(height) < 1 or int(width) < 1:
+            raise ValueError(f"image size must be positive, got height={height}, width={width}")
+        focal = intrinsics[..., 0, 0] * intrinsics[..., 1, 1]
+        if bool((focal.abs() < 1e-12).any()) or bool(
+            (torch.linalg.det(intrinsics.double()).abs() < 1e-12).any()
+        ):
+            raise ValueError("intrinsics must be invertible (found a singular K or zero focal)")
+        self.intrinsics = intrinsics
+        self.extrinsics = extrinsics
+        self.height = int(height)
+        self.width = int(width)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Leading batch dimensions, e.g. ``(B,)`` or ``(B, V)``."""
+        return self.intrinsics.shape[:-2]
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the camera tensors."""
+        return self.intrinsics.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Floating dtype of the camera tensors."""
+        return self.intrinsics.dtype
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(H, W)`` in pixels."""
+        return self.height, self.width
+
+    @property
+    def rotation(self) -> torch.Tensor:
+        """World-to-camera rotation ``R``: ``(..., 3, 3)``."""
+        return self.extrinsics[..., :3, :3]
+
+    @property
+    def translation(self) -> torch.Tensor:
+        """World-to-camera translation ``t``: ``(..., 3)``."""
+        return self.extrinsics[..., :3, 3]
+
+    @property
+    def centers(self) -> torch.Tensor:
+        """Camera centres in world coordinates ``C = -R^T t``: ``(..., 3)``."""
+        return -(self.rotation.transpose(-1, -2) @ self.translation.unsqueeze(-1)).squeeze(-1)
+
+    @property
+    def camera_to_world(self) -> torch.Tensor:
+        """Inverse extrinsics ``(..., 4, 4)`` (rigid inverse, kornia)."""
+        E = self.extrinsics
+        # kornia's rigid inverse accepts (N, 4, 4) only: flatten the batch dims around it.
+        return inverse_transformation(E.reshape(-1, 4, 4)).view(E.shape)
+
+    @property
+    def principal_axis(self) -> torch.Tensor:
+        """Unit viewing direction in world coordinates (third row of ``R``): ``(..., 3)``."""
+        return self.rotation[..., 2, :]
+
+    # ------------------------------------------------------------------ conversions
+    def to(self, *args, **kwargs) -> Camera:
+        """Move/cast like ``Tensor.to`` (device and/or dtype); returns a new camera."""
+        return Camera(
+            self.intrinsics.to(*args, **kwargs),
+            self.extrinsics.to(*args, **kwargs),
+            self.height,
+            self.width,
+        )
+
+    def view(self, index: int) -> Camera:
+        """Select view ``index`` along the last batch dimension.
+
+        ``(B, V)`` cameras give ``(B,)`` cameras; ``(V,)`` cameras give unbatched ones.
+        """
+        if len(self.batch_shape) == 0:
+            raise ValueError("view() needs at least one batch dimension")
+        n = self.batch_shape[-1]
+        if not -n <= index < n:
+            raise ValueError(f"view index {index} out of range for {n} views")
+        return Camera(
+            self.intrinsics[..., index, :, :],
+            self.extrinsics[..., index, :, :],
+            self.height,
+            self.width,
+        )
+
+    def __getitem__(self, index) -> Camera:
+        """Index the batch dimensions like a tensor (the matrix dims are kept)."""
+        if not isinstance(index, tuple):
+            index = (index,)
+        return Camera(
+            self.intrinsics[index], self.extrinsics[index], self.height, self.width
+        )
+
+    @staticmethod
+    def stack(cameras: Sequence[Camera], dim: int = 0) -> Camera:
+        """Stack cameras of equal image size along a new batch dimension ``dim``."""
+        if not cameras:
+            raise ValueError("cameras must not be empty")
+        sizes = {c.image_size for c in cameras}
+        if len(sizes) != 1:
+            raise ValueError(f"cameras have different image sizes: {sorted(sizes)}")
+        nb = len(cameras[0].batch_shape)
+        d = dim if dim >= 0 else dim + nb + 1
+        K = torch.stack([c.intrinsics for c in cameras], d)
+        E = torch.stack([c.extrinsics for c in cameras], d)
+        return Camera(K, E, cameras[0].height, cameras[0].width)
+
+    def scale(self, factor: float | Sequence[float]) -> Camera:
+        """Cameras of the image resized by ``factor`` (half-pixel rule, :func:`scale_intrinsics`).
+
+        The new image size is ``round(H * sy), round(W * sx)``.
+        """
+        if isinstance(factor, (int, float)):
+            sx = sy = float(factor)
+        else:
+            sx, sy = (float(f) for f in factor)
+        K = scale_intrinsics(self.intrinsics, (sx, sy))
+        return Camera(
+            K, self.extrinsics, max(1, round(self.height * sy)), max(1, round(self.width * sx))
+        )
+
+    def resize(self, height: int, width: int) -> Camera:
+        """Cameras of the image resized to ``(height, width)`` (per-axis half-pixel rule)."""
+        return Camera(
+            scale_intrinsics(self.intrinsics, (width / self.width, height / self.height)),
+            self.extrinsics,
+            height,
+            width,
+        )
+
+    def crop(self, top: int, left: int, height: int, width: int) -> Camera:
+        """Cameras of the crop ``[top:top+height, left:left+width]`` of the image."""
+        if top < 0 or left < 0 or top + height > self.height or left + width > self.width:
+            raise ValueError(
+                f"crop (top={top}, left={left}, height={height}, width={width}) "
+                f"exceeds the image {self.height}x{self.width}"
+            )
+        return Camera(crop_intrinsics(self.intrinsics, top, left), self.extrinsics, height, width)
+
+    # ------------------------------------------------------------------ geometry
+    def world_to_camera(self, points_world: torch.Tensor) -> torch.Tensor:
+        """Transform world points ``(..., N, 3)`` into each camera's frame ``(..., N, 3)``."""
+        check_shape(points_world, "points_world", ("...", "N", 3))
+        return transform_points(self.extrinsics, points_world)
+
+    def project(self, points_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Project world points to pixels.
+
+        Args:
+            points_world: ``(*batch, N, 3)`` in world coordinates (scene unit).
+
+        Returns:
+            ``pixels`` ``(*batch, N, 2)`` as ``(u, v)`` and ``depth`` ``(*batch, N)``
+            (camera-frame z). Points with ``depth <= DEPTH_EPS`` are behind the camera: their
+            pixels are NaN, because kornia's projection would silently mirror them
+            (kornia issues 4555, 4267).
+        """
+        check_tensor(points_world, "points_world")
+        pc = self.world_to_camera(points_world)
+        z = pc[..., 2]
+        front = z > DEPTH_EPS
+        # Project a safe copy (kornia divides by z), then blank out points behind the camera.
+        safe = torch.where(front.unsqueeze(-1), pc, torch.ones_like(pc))
+        K = self.intrinsics.unsqueeze(-3).expand(*pc.shape[:-1], 3, 3)
+        pix = project_points(safe, K)
+        pix = torch.where(front.unsqueeze(-1), pix, torch.full_like(pix, float("nan")))
+        return pix, z
+
+    def pixel_grid(self) -> torch.Tensor:
+        """Integer pixel centres ``(H, W, 2)`` as ``(u, v)``."""
+        return create_meshgrid(
+            self.height,
+            self.width,
+            normalized_coordinates=False,
+            device=self.device,
+            dtype=self.dtype,
+        )[0]
+
+    def unproject(self, depth: torch.Tensor) -> torch.Tensor:
+        """Back-project a depth map of every pixel to world points.
+
+        Args:
+            depth: ``(*batch, H, W)`` camera-frame z (scene unit), ``H, W`` the camera's size.
+
+        Returns:
+            World points ``(*batch, H, W, 3)``.
+        """
+        check_shape(depth, "depth", ("...", self.height, self.width))
+        if depth.shape[:-2] != self.batch_shape:
+            raise ValueError(
+                f"depth batch shape {tuple(depth.shape[:-2])} differs from the cameras' "
+                f"{tuple(self.batch_shape)}"
+            )
+        grid = self.pixel_grid().expand(*self.batch_shape, self.height, self.width, 2)
+        K = self.intrinsics[..., None, None, :, :].expand(*grid.shape[:-1], 3, 3)
+        pc = unproject_points(grid, depth.unsqueeze(-1), K)  # camera frame, z = depth
+        return transform_points(self.camera_to_world, pc.flatten(-3, -2)).view(pc.shape)
+
+    def __repr__(self) -> str:
+        return (
+            f"Camera(batch_shape={tuple(self.batch_shape)}, size={self.height}x{self.width}, "
+            f"dtype={self.dtype}, device={self.device})"
+        )
+

@@ -1,0 +1,229 @@
+"""Epipolar geometry of reference pixels and the paper's residual depth search range.
+
+For a reference pixel ``p`` the ray ``d -> d A p + b`` (see
+:func:`cvptools.geometry.warping.relative_projection`) traces the epipolar line in the source
+image: it starts at the epipole (``d = 0``) and runs to the vanishing point of the ray
+(``d -> inf``). Every source pixel ``q`` on that line back-projects to a ray that meets the
+reference ray exactly, at the depth
+
+    d(q) = ((q b_z - b_xy) . e) / ((a_xy - q a_z) . e),    a = A p,
+
+where ``e`` is the line's direction. This closed form is the ray intersection of DESIGN.md
+section 1 item 6, without iteration.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from kornia.geometry.conversions import convert_points_to_homogeneous
+
+from cvptools._validation import check_batch, check_same_device, check_shape, check_tensor
+from cvptools.geometry.camera import DEPTH_EPS, Camera
+from cvptools.geometry.warping import relative_projection
+
+__all__ = [
+    "EpipolarGeometry",
+    "epipolar_geometry",
+    "depth_at_source_pixel",
+    "SearchRange",
+    "residual_search_range",
+    "REDUCTIONS",
+]
+
+#: How :func:`residual_search_range` combines the source views.
+REDUCTIONS = ("mean", "min", "max")
+
+
+class EpipolarGeometry(NamedTuple):
+    """Where reference pixels at their depth land in a source view.
+
+    Attributes:
+        pixels: projections ``(B, H, W, 2)`` as ``(u, v)`` source pixels.
+        direction: unit direction ``(B, H, W, 2)`` of the epipolar line at the projection,
+            pointing towards increasing reference depth.
+        valid: ``(B, H, W)`` bool: the point is in front of both cameras and the line is
+            well defined (non-zero baseline, finite depth).
+        ray: ``(B, H, W, 3)`` the vector ``a = A p`` (homogeneous source direction of the ray).
+        offset: ``(B, 3)`` the vector ``b`` (homogeneous source image of the reference centre).
+    """
+
+    pixels: torch.Tensor
+    direction: torch.Tensor
+    valid: torch.Tensor
+    ray: torch.Tensor
+    offset: torch.Tensor
+
+
+def _check_depth(depth: torch.Tensor, ref: Camera, name: str = "depth") -> None:
+    check_shape(depth, name, ("B", ref.height, ref.width))
+    check_batch(ref.batch_shape[0], depth.shape[0], name)
+    check_same_device((name, depth), ("ref", ref.intrinsics))
+
+
+def epipolar_geometry(depth: torch.Tensor, ref: Camera, src: Camera) -> EpipolarGeometry:
+    """Project each reference pixel at its depth into ``src`` and give the epipolar direction.
+
+    Args:
+        depth: reference depth map ``(B, H, W)`` (scene unit); pixels with depth <= 0 or
+            non-finite depth are returned invalid.
+        ref: reference cameras ``(B,)`` of image size ``(H, W)``.
+        src: source cameras ``(B,)``.
+
+    Returns:
+        :class:`EpipolarGeometry` with ``pixels`` and ``direction`` ``(B, H, W, 2)``.
+    """
+    check_tensor(depth, "depth")
+    _check_depth(depth, ref)
+    A, b = relative_projection(ref, src)
+    A, b = A.to(depth.dtype), b.to(depth.dtype)
+    grid = convert_points_to_homogeneous(ref.pixel_grid().to(depth.dtype))
+    a = torch.einsum("bij,hwj->bhwi", A, grid)  # (B, H, W, 3)
+    bb = b[:, None, None, :]
+    good_depth = torch.isfinite(depth) & (depth > 0)
+    d = torch.where(good_depth, depth, torch.ones_like(depth))
+    x = d.unsqueeze(-1) * a + bb
+    z = x[..., 2]
+    front = z > DEPTH_EPS
+    z_safe = torch.where(front, z, torch.ones_like(z))
+    pixels = x[..., :2] / z_safe.unsqueeze(-1)
+    # d/dd of the projection is (a_xy b_z - b_xy a_z) / z^2: its sign is that of the numerator.
+    tangent = a[..., :2] * bb[..., 2:] - bb[..., :2] * a[..., 2:]
+    norm = tangent.norm(dim=-1)
+    scale = norm.amax().clamp_min(torch.finfo(depth.dtype).tiny)
+    line_ok = norm > 1e-12 * scale
+    direction = tangent / torch.where(line_ok, norm, torch.ones_like(norm)).unsqueeze(-1)
+    valid = good_depth & front & line_ok
+    return EpipolarGeometry(pixels, direction, valid, a, b)
+
+
+def depth_at_source_pixel(
+    geometry: EpipolarGeometry, shift: float | torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth along each reference ray whose projection is ``shift`` px along the epipolar line.
+
+    Args:
+        geometry: the output of :func:`epipolar_geometry`.
+        shift: signed distance in source pixels from the projection, along ``direction``
+            (positive = towards larger depth); a float or a ``(B, H, W)`` tensor.
+
+    Returns:
+        ``depth`` ``(B, H, W)`` and ``valid`` ``(B, H, W)``: invalid where the shifted pixel
+        is beyond the epipole or the ray's vanishing point (no intersection in front of both
+        cameras); invalid depths are set to NaN.
+    """
+    e = geometry.direction
+    q = geometry.pixels + shift * e if not torch.is_tensor(shift) else (
+        geometry.pixels + shift.unsqueeze(-1) * e
+    )
+    a = geometry.ray
+    b = geometry.offset[:, None, None, :]
+    num = ((q * b[..., 2:] - b[..., :2]) * e).sum(-1)
+    den = ((a[..., :2] - q * a[..., 2:]) * e).sum(-1)
+    den_ok = den.abs() > torch.finfo(den.dtype).eps * (a[..., :2].norm(dim=-1) + 1)
+    d = num / torch.where(den_ok, den, torch.ones_like(den))
+    z_src = d * a[..., 2] + b[..., 2]
+    valid = geometry.valid & den_ok & torch.isfinite(d) & (d > 0) & (z_src > DEPTH_EPS)
+    return torch.where(valid, d, torch.full_like(d, float("nan"))), valid
+
+
+class SearchRange(NamedTuple):
+    """Per-pixel residual depth search range.
+
+    Attributes:
+        lower: ``(B, H, W)`` depth of the near bound.
+        upper: ``(B, H, W)`` depth of the far bound.
+        valid: ``(B, H, W)`` bool: at least one source view gave a bounded range; elsewhere
+            ``lower = upper = depth`` (zero span: the refinement keeps the depth).
+    """
+
+    lower: torch.Tensor
+    upper: torch.Tensor
+    valid: torch.Tensor
+
+    @property
+    def span(self) -> torch.Tensor:
+        """``upper - lower``: ``(B, H, W)``."""
+        return self.upper - self.lower
+
+
+def _as_views(srcs: Camera | Sequence[Camera]) -> list[Camera]:
+    if isinstance(srcs, Camera):
+        if len(srcs.batch_shape) == 1:
+            return [srcs]
+        if len(srcs.batch_shape) != 2:
+            raise ValueError(f"srcs must have batch shape (B,) or (B, N), got {srcs.batch_shape}")
+        return [srcs.view(i) for i in range(srcs.batch_shape[1])]
+    views = list(srcs)
+    if not views:
+        raise ValueError("srcs must hold at least one source camera")
+    return views
+
+
+def residual_search_range(
+    depth: torch.Tensor,
+    ref: Camera,
+    srcs: Camera | Sequence[Camera],
+    pixel_radius: float = 2.0,
+    reduction: str = "mean",
+) -> SearchRange:
+    """The paper's per-pixel depth search range from ``±pixel_radius`` px on the epipolar line.
+
+    For every reference pixel at its current depth and every source view, the depth is
+    projected into the source view and moved ``pixel_radius`` px both ways along the epipolar
+    line; the two source pixels are back-projected as rays and intersected with the reference
+    ray (closed form). The two depths bound the range for that view. Views are combined by
+    ``reduction``: ``"mean"`` averages the bounds over the views that bound the pixel,
+    ``"min"`` / ``"max"`` take the bounds of the view with the smallest / largest span.
+
+    Args:
+        depth: current depth estimate ``(B, H, W)`` (> 0, scene unit).
+        ref: reference cameras ``(B,)`` of image size ``(H, W)`` (the depth map's level).
+        srcs: source cameras, batch shape ``(B, N)`` or a list of ``(B,)`` cameras, with the
+            intrinsics of the same pyramid level as ``ref``.
+        pixel_radius: ``r`` in source pixels (> 0); the paper uses 2.
+        reduction: one of ``"mean"``, ``"min"``, ``"max"``.
+
+    Returns:
+        :class:`SearchRange` with ``lower`` / ``upper`` ``(B, H, W)``; ``lower <= depth <= upper``.
+
+    Example:
+        >>> rng = residual_search_range(depth_up, cams_l.view(0), src_cams_l)
+        >>> spacing = rng.span / 8   # M = 8 residual hypotheses, ~0.5 px apart
+    """
+    check_tensor(depth, "depth")
+    _check_depth(depth, ref)
+    if not (float(pixel_radius) > 0 and torch.isfinite(torch.tensor(float(pixel_radius)))):
+        raise ValueError(f"pixel_radius must be finite and > 0, got {pixel_radius}")
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+    views = _as_views(srcs)
+    lowers, uppers, valids = [], [], []
+    for src in views:
+        geo = epipolar_geometry(depth, ref, src)
+        lo, ok_lo = depth_at_source_pixel(geo, -float(pixel_radius))
+        hi, ok_hi = depth_at_source_pixel(geo, float(pixel_radius))
+        lowers.append(lo)
+        uppers.append(hi)
+        valids.append(ok_lo & ok_hi)
+    lo = torch.stack(lowers)  # (N, B, H, W)
+    hi = torch.stack(uppers)
+    ok = torch.stack(valids)
+    any_ok = ok.any(0)
+    zero = torch.zeros_like(lo)
+    if reduction == "mean":
+        count = ok.sum(0).clamp_min(1).to(depth.dtype)
+        lower = torch.where(ok, lo, zero).sum(0) / count
+        upper = torch.where(ok, hi, zero).sum(0) / count
+    else:
+        span = hi - lo
+        fill = float("inf") if reduction == "min" else float("-inf")
+        span = torch.where(ok, span, torch.full_like(span, fill))
+        idx = (span.argmin(0) if reduction == "min" else span.argmax(0)).unsqueeze(0)
+        lower = torch.where(ok, lo, zero).gather(0, idx)[0]
+        upper = torch.where(ok, hi, zero).gather(0, idx)[0]
+    lower = torch.where(any_ok, lower, depth)
+    upper = torch.where(any_ok, upper, depth)
+    return SearchRange(lower, upper, any_ok)
