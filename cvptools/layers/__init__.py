@@ -1,0 +1,43 @@
+"""Cost-volume-pyramid building blocks, each usable on its own in another network.
+
+Example:
+    >>> from cvptools.layers import FeatureNet, VarianceCostVolume, CostRegularization3D
+"""
+
+from cvptools.layers.cost_volume import VarianceCostVolume, variance_cost_volume
+from cvptools.layers.hypotheses import (
+    ResidualHypotheses,
+    plane_hypotheses,
+    residual_hypotheses,
+    upsample_depth,
+)
+from cvptools.layers.pyramid import (
+    DEFAULT_FEATURE_CHANNELS,
+    FeatureNet,
+    FeaturePyramid,
+    ImagePyramid,
+    downsample_image,
+    image_pyramid,
+)
+from cvptools.layers.regression import DepthRegression, soft_argmax_depth, window_confidence
+from cvptools.layers.regularization import ConvBnReLU3d, CostRegularization3D
+
+__all__ = [
+    "DEFAULT_FEATURE_CHANNELS",
+    "ConvBnReLU3d",
+    "CostRegularization3D",
+    "DepthRegression",
+    "FeatureNet",
+    "FeaturePyramid",
+    "ImagePyramid",
+    "ResidualHypotheses",
+    "VarianceCostVolume",
+    "downsample_image",
+    "image_pyramid",
+    "plane_hypotheses",
+    "residual_hypotheses",
+    "soft_argmax_depth",
+    "upsample_depth",
+    "variance_cost_volume",
+    "window_confidence",
+]

@@ -1,0 +1,5 @@
+"""Complete depth networks built from :mod:`cvptools.layers`."""
+
+from cvptools.models.cvp import PRECISIONS, CVPConfig, CVPMVSNet, CVPOutput
+
+__all__ = ["PRECISIONS", "CVPConfig", "CVPMVSNet", "CVPOutput"]
