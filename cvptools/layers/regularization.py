@@ -76,8 +76,12 @@ class CostRegularization3D(nn.Module):
         c0 = self.conv0a(self.conv0(cost))
         c2 = self.conv2a(self.conv2(self.conv1(c0)))
         x = self.conv4a(self.conv4(self.conv3(c2)))
-        x = self.conv5(x).add_(c2)
+        # In-place skip additions save memory in inference, but autograd needs the ReLU outputs.
+        inplace = not torch.is_grad_enabled()
+        x = self.conv5(x)
+        x = x.add_(c2) if inplace else x + c2
         del c2
-        x = self.conv6(x).add_(c0)
+        x = self.conv6(x)
+        x = x.add_(c0) if inplace else x + c0
         del c0
         return self.prob0(x).squeeze(1)
