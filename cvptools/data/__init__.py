@@ -17,6 +17,9 @@ _EXPORTS = {
     "SceneDataset": "datasets", "DTUDataset": "datasets", "TanksAndTemplesDataset": "datasets",
     # colmap
     "read_colmap_model": "colmap", "colmap_to_mvsnet": "colmap",
+    "write_colmap_model": "colmap", "ColmapModel": "colmap", "ColmapCamera": "colmap",
+    "ColmapImage": "colmap", "ColmapPoint3D": "colmap",
+    "build_sample": "scene",
     # synthetic
     "make_scene": "synthetic", "write_scene": "synthetic", "make_dataset": "synthetic",
     "SyntheticScene": "synthetic",
