@@ -7,12 +7,13 @@ optical axis in the scene's unit.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
-from kornia.geometry.camera.perspective import project_points, unproject_points
+from kornia.geometry import create_meshgrid
+from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import inverse_transformation, transform_points
-from kornia.utils import create_meshgrid
 
 from cvptools._validation import check_finite, check_shape, check_tensor
 
@@ -20,6 +21,19 @@ __all__ = ["Camera", "scale_intrinsics", "crop_intrinsics", "DEPTH_EPS"]
 
 #: Points with camera-frame depth at or below this value count as behind the camera.
 DEPTH_EPS = 1e-6
+
+
+def _factors(factor: float | Sequence[float]) -> tuple[float, float]:
+    """``(sx, sy)`` from one factor or a pair; ValueError naming ``factor`` unless finite > 0."""
+    if isinstance(factor, (int, float)):
+        sx = sy = float(factor)
+    else:
+        if len(factor) != 2:
+            raise ValueError(f"factor must be a number or (sx, sy), got {factor!r}")
+        sx, sy = (float(f) for f in factor)
+    if not (math.isfinite(sx) and math.isfinite(sy) and sx > 0 and sy > 0):
+        raise ValueError(f"factor must be finite and > 0, got {factor!r}")
+    return sx, sy
 
 
 def scale_intrinsics(intrinsics: torch.Tensor, factor: float | Sequence[float]) -> torch.Tensor:
@@ -45,14 +59,7 @@ def scale_intrinsics(intrinsics: torch.Tensor, factor: float | Sequence[float]) 
                 [ 0.0000, 50.0000, 31.5000]])
     """
     check_shape(intrinsics, "intrinsics", ("...", 3, 3))
-    if isinstance(factor, (int, float)):
-        sx = sy = float(factor)
-    else:
-        if len(factor) != 2:
-            raise ValueError(f"factor must be a number or (sx, sy), got {factor!r}")
-        sx, sy = (float(f) for f in factor)
-    if not (sx > 0 and sy > 0) or not all(map(torch.isfinite, torch.tensor([sx, sy]))):
-        raise ValueError(f"factor must be finite and > 0, got {factor!r}")
+    sx, sy = _factors(factor)
     out = intrinsics.clone()
     out[..., 0, :] = intrinsics[..., 0, :] * sx
     out[..., 1, :] = intrinsics[..., 1, :] * sy
@@ -235,10 +242,7 @@ class Camera:
 
         The new image size is ``round(H * sy), round(W * sx)``.
         """
-        if isinstance(factor, (int, float)):
-            sx = sy = float(factor)
-        else:
-            sx, sy = (float(f) for f in factor)
+        sx, sy = _factors(factor)
         K = scale_intrinsics(self.intrinsics, (sx, sy))
         return Camera(
             K, self.extrinsics, max(1, round(self.height * sy)), max(1, round(self.width * sx))
@@ -278,16 +282,17 @@ class Camera:
             ``pixels`` ``(*batch, N, 2)`` as ``(u, v)`` and ``depth`` ``(*batch, N)``
             (camera-frame z). Points with ``depth <= DEPTH_EPS`` are behind the camera: their
             pixels are NaN, because kornia's projection would silently mirror them
-            (kornia issues 4555, 4267).
+            (kornia issues 4555, 4267). The full ``K`` is applied, skew ``K[0, 1]`` included
+            (kornia's ``project_points`` ignores it).
         """
         check_tensor(points_world, "points_world")
         pc = self.world_to_camera(points_world)
         z = pc[..., 2]
         front = z > DEPTH_EPS
-        # Project a safe copy (kornia divides by z), then blank out points behind the camera.
+        # Project a safe copy (we divide by z), then blank out points behind the camera.
         safe = torch.where(front.unsqueeze(-1), pc, torch.ones_like(pc))
-        K = self.intrinsics.unsqueeze(-3).expand(*pc.shape[:-1], 3, 3)
-        pix = project_points(safe, K)
+        ph = safe @ self.intrinsics.transpose(-1, -2)  # (*batch, N, 3) homogeneous pixels
+        pix = ph[..., :2] / ph[..., 2:3]
         pix = torch.where(front.unsqueeze(-1), pix, torch.full_like(pix, float("nan")))
         return pix, z
 
@@ -308,7 +313,8 @@ class Camera:
             depth: ``(*batch, H, W)`` camera-frame z (scene unit), ``H, W`` the camera's size.
 
         Returns:
-            World points ``(*batch, H, W, 3)``.
+            World points ``(*batch, H, W, 3)``: ``d K^-1 (u, v, 1)`` in the camera frame (full
+            ``K``, skew included), moved to the world frame.
         """
         check_shape(depth, "depth", ("...", self.height, self.width))
         if depth.shape[:-2] != self.batch_shape:
@@ -316,9 +322,11 @@ class Camera:
                 f"depth batch shape {tuple(depth.shape[:-2])} differs from the cameras' "
                 f"{tuple(self.batch_shape)}"
             )
-        grid = self.pixel_grid().expand(*self.batch_shape, self.height, self.width, 2)
-        K = self.intrinsics[..., None, None, :, :].expand(*grid.shape[:-1], 3, 3)
-        pc = unproject_points(grid, depth.unsqueeze(-1), K)  # camera frame, z = depth
+        grid = convert_points_to_homogeneous(self.pixel_grid())  # (H, W, 3)
+        # Rays with camera-frame z = 1 (kornia's unproject_points ignores the skew K[0, 1]).
+        rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(self.intrinsics), grid)
+        rays = rays / rays[..., 2:3]
+        pc = rays * depth.unsqueeze(-1)  # camera frame, z = depth
         return transform_points(self.camera_to_world, pc.flatten(-3, -2)).view(pc.shape)
 
     def __repr__(self) -> str:

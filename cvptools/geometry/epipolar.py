@@ -58,6 +58,11 @@ class EpipolarGeometry(NamedTuple):
 
 
 def _check_depth(depth: torch.Tensor, ref: Camera, name: str = "depth") -> None:
+    # ref first: its size and batch define the expected depth shape.
+    if not isinstance(ref, Camera):
+        raise ValueError(f"ref must be a cvptools.geometry.Camera, got {type(ref).__name__}")
+    if len(ref.batch_shape) != 1:
+        raise ValueError(f"ref must have batch shape (B,), got {tuple(ref.batch_shape)}")
     check_shape(depth, name, ("B", ref.height, ref.width))
     check_batch(ref.batch_shape[0], depth.shape[0], name)
     check_same_device((name, depth), ("ref", ref.intrinsics))

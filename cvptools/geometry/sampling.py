@@ -13,7 +13,13 @@ from collections.abc import Sequence
 
 import torch
 
-from cvptools._validation import check_batch, check_positive, check_shape, check_tensor
+from cvptools._validation import (
+    check_batch,
+    check_positive,
+    check_same_device,
+    check_shape,
+    check_tensor,
+)
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.epipolar import _as_views, residual_search_range
 from cvptools.geometry.warping import project_reference_rays
@@ -25,6 +31,28 @@ __all__ = [
     "plan_pyramid",
     "pyramid_sizes",
 ]
+
+
+def _check_range(ref: Camera, depth_min: torch.Tensor, depth_max: torch.Tensor) -> int:
+    """Validate a ``(B,)`` depth range for ``(B,)`` reference cameras; returns ``B``."""
+    if not isinstance(ref, Camera) or len(ref.batch_shape) != 1:
+        shape = tuple(ref.batch_shape) if isinstance(ref, Camera) else type(ref).__name__
+        raise ValueError(f"ref must be a Camera with batch shape (B,), got {shape}")
+    B = ref.batch_shape[0]
+    for name, t in (("depth_min", depth_min), ("depth_max", depth_max)):
+        check_tensor(t, name)
+        check_shape(t, name, ("B",))
+        check_batch(B, t.shape[0], name)
+        check_same_device((name, t), ("ref", ref.intrinsics))
+        check_positive(t, name)
+    if not bool((depth_max > depth_min).all()):
+        raise ValueError("depth_max must be greater than depth_min (are they swapped?)")
+    return B
+
+
+def _check_pixels(value: float, name: str) -> None:
+    if not (math.isfinite(float(value)) and float(value) > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value}")
 
 
 def depth_interval_for_pixel_shift(
@@ -41,12 +69,13 @@ def depth_interval_for_pixel_shift(
         depth: ``(B, H, W)`` depths (> 0, scene unit).
         ref: reference cameras ``(B,)``.
         src: one source view ``(B,)``.
-        pixels: the image displacement ``p`` (> 0) in source pixels.
+        pixels: the image displacement ``p`` (finite, > 0) in source pixels.
 
     Returns:
         ``(B, H, W)`` depth interval in the scene unit; NaN where undefined (no baseline,
         point behind a camera, or the shift passes the epipole/vanishing point).
     """
+    _check_pixels(pixels, "pixels")
     rng = residual_search_range(depth, ref, src, pixel_radius=pixels, reduction="mean")
     return torch.where(rng.valid, rng.span / 2, torch.full_like(depth, float("nan")))
 
@@ -67,13 +96,20 @@ def epipolar_segment_length(
     Args:
         ref: reference cameras ``(B,)``.
         src: source cameras ``(B,)``.
-        depth_min: ``(B,)`` near depth.
-        depth_max: ``(B,)`` far depth.
+        depth_min: ``(B,)`` near depth (> 0, scene unit).
+        depth_max: ``(B,)`` far depth (> depth_min).
         stride: pixel subsampling of the reference grid (>= 1).
 
     Returns:
         ``(B,)`` mean segment length in source pixels.
+
+    Raises:
+        ValueError: on a bad range (shape, batch, device, non-finite, non-positive, swapped),
+            ``ref`` not ``(B,)`` cameras, or ``stride < 1``.
     """
+    _check_range(ref, depth_min, depth_max)
+    if not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
     planes = torch.stack([depth_min, (depth_min + depth_max) / 2, depth_max], 1)
     pix, front = project_reference_rays(ref, src, planes)
     pix, front = pix[:, :, ::stride, ::stride], front[:, :, ::stride, ::stride]
@@ -108,27 +144,22 @@ def num_depth_planes(
         srcs: source cameras ``(B, N)`` or a list of ``(B,)`` cameras, same level.
         depth_min: ``(B,)`` near depth (> 0).
         depth_max: ``(B,)`` far depth (> depth_min).
-        pixel_interval: target displacement between neighbouring planes, source px.
+        pixel_interval: target displacement between neighbouring planes, source px
+            (finite, > 0).
         reduction: ``"mean"``, ``"min"`` or ``"max"`` over the source views.
 
     Returns:
         ``(B,)`` int64 plane counts (>= 1).
 
+    Raises:
+        ValueError: on a bad depth range (see :func:`epipolar_segment_length`), a non-finite
+            or non-positive ``pixel_interval`` or an unknown ``reduction``.
+
     Example:
         >>> num_depth_planes(cams.view(0), src_cams, dmin, dmax)   # DTU 160x128 -> ~ 48
     """
-    B = ref.batch_shape[0] if len(ref.batch_shape) == 1 else None
-    if B is None:
-        raise ValueError(f"ref must have batch shape (B,), got {tuple(ref.batch_shape)}")
-    for name, t in (("depth_min", depth_min), ("depth_max", depth_max)):
-        check_tensor(t, name)
-        check_shape(t, name, ("B",))
-        check_batch(B, t.shape[0], name)
-        check_positive(t, name)
-    if not bool((depth_max > depth_min).all()):
-        raise ValueError("depth_max must be greater than depth_min (are they swapped?)")
-    if not pixel_interval > 0:
-        raise ValueError(f"pixel_interval must be > 0, got {pixel_interval}")
+    _check_range(ref, depth_min, depth_max)
+    _check_pixels(pixel_interval, "pixel_interval")
     if reduction not in ("mean", "min", "max"):
         raise ValueError(f"reduction must be 'mean', 'min' or 'max', got {reduction!r}")
     lengths = torch.stack(
