@@ -55,6 +55,12 @@ class ResidualHypotheses(nn.Module):
     ``d_p + m s_p / M``, ``m = -M/2 .. M/2 - 1``. The range is computed without gradient
     (it is a sampling plan); gradients flow through ``d_p``.
 
+    The span is capped at ``d_p``: where the far bound runs off towards infinity (disparity
+    barely above ``pixel_radius``: tiny baselines, pixels near the epipole) the symmetric
+    hypotheses would otherwise reach zero or negative depth. Capped pixels get the range
+    ``[d_p / 2, 3 d_p / 2]`` (so every hypothesis is >= ``d_p / 2``); ordinary pixels, whose
+    span is a small fraction of the depth, are unaffected.
+
     Args:
         num_hypotheses: ``M`` (8 in the paper).
         pixel_radius: ``r`` in source pixels (2 in the paper).
@@ -85,6 +91,14 @@ class ResidualHypotheses(nn.Module):
             rng = residual_search_range(
                 depth.detach(), ref, srcs, self.pixel_radius, self.reduction
             )
+            d = depth.detach()
+            wide = rng.span > d
+            if bool(wide.any()):
+                rng = SearchRange(
+                    torch.where(wide, 0.5 * d, rng.lower),
+                    torch.where(wide, 1.5 * d, rng.upper),
+                    rng.valid,
+                )
         return residual_hypotheses(depth, rng.span, self.num_hypotheses), rng
 
 

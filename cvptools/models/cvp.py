@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -25,6 +26,9 @@ from cvptools.layers.hypotheses import ResidualHypotheses, plane_hypotheses, ups
 from cvptools.layers.pyramid import DEFAULT_FEATURE_CHANNELS, FeatureNet, image_pyramid
 from cvptools.layers.regression import soft_argmax_depth
 from cvptools.layers.regularization import CostRegularization3D
+
+if TYPE_CHECKING:
+    from cvptools.models.legacy import LegacyOptions
 
 __all__ = ["CVPConfig", "CVPOutput", "CVPMVSNet", "PRECISIONS"]
 
@@ -49,6 +53,9 @@ class CVPConfig:
         confidence_window: hypotheses summed for the confidence (4).
         precision: ``"fp32"`` or ``"bf16"`` (autocast of the convolutions; warping, variance,
             soft-argmax and geometry stay in float32).
+        legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
+            reproducing the released implementation's numerics (``True`` = all switches,
+            a dict as written by :meth:`to_dict` is accepted).
     """
 
     levels: int | str = "auto"
@@ -59,8 +66,13 @@ class CVPConfig:
     feature_channels: tuple[int, ...] = DEFAULT_FEATURE_CHANNELS
     confidence_window: int = 4
     precision: str = "fp32"
+    legacy: LegacyOptions | None = None
 
     def __post_init__(self) -> None:
+        if self.legacy is not None:  # lazy: legacy.py builds on this module's layers
+            from cvptools.models.legacy import LegacyOptions
+
+            self.legacy = LegacyOptions.coerce(self.legacy)
         if self.levels != "auto" and (not isinstance(self.levels, int) or self.levels < 1):
             raise ValueError(f"levels must be 'auto' or an int >= 1, got {self.levels!r}")
         for name in ("coarse_planes", "residual_hypotheses"):
@@ -241,6 +253,10 @@ class CVPMVSNet(nn.Module):
         Returns:
             :class:`CVPOutput`.
         """
+        if self.config.legacy is not None:
+            from cvptools.models.legacy import legacy_forward
+
+            return legacy_forward(self, images, intrinsics, extrinsics, depth_min, depth_max)
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
         levels = self.check_size(H, W)
@@ -315,6 +331,18 @@ class CVPMVSNet(nn.Module):
         except RuntimeError as exc:
             raise ValueError(f"{path}: weights do not match the network: {exc}") from None
         return net
+
+    @classmethod
+    def from_released_checkpoint(cls, path: str | Path, **config_overrides) -> CVPMVSNet:
+        """A checkpoint of the released implementation, in legacy mode and eval mode.
+
+        See :func:`cvptools.models.released.from_released_checkpoint` (the key table, the
+        errors); ``config_overrides`` are :class:`CVPConfig` fields (``legacy=False`` for
+        paper numerics).
+        """
+        from cvptools.models.released import from_released_checkpoint
+
+        return from_released_checkpoint(path, **config_overrides)
 
     @classmethod
     def pretrained(cls, **overrides) -> CVPMVSNet:
