@@ -37,7 +37,9 @@ def depth_pyramid(
     check_shape(depth, "depth", ("B", "H", "W"))
     valid = torch.isfinite(depth) & (depth > 0)
     if mask is not None:
-        check_shape(mask, "mask", tuple(depth.shape))
+        if not isinstance(mask, torch.Tensor) or mask.shape != depth.shape:
+            got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+            raise ValueError(f"mask must be a tensor of shape {tuple(depth.shape)}, got {got}")
         valid = valid & mask.bool()
     d = torch.where(valid, depth, torch.zeros_like(depth))
     out = [(d, valid)]

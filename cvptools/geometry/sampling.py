@@ -156,7 +156,7 @@ def num_depth_planes(
             or non-positive ``pixel_interval`` or an unknown ``reduction``.
 
     Example:
-        >>> num_depth_planes(cams.view(0), src_cams, dmin, dmax)   # DTU 160x128 -> ~ 48
+        >>> num_depth_planes(cams.view(0), src_cams, dmin, dmax)   # (B,) plane counts
     """
     _check_range(ref, depth_min, depth_max)
     _check_pixels(pixel_interval, "pixel_interval")

@@ -1,0 +1,95 @@
+"""Depth accuracy of a checkpoint on held-out synthetic test scenes (issue 5's validation table).
+
+For each of ``--scenes`` test seeds (``cvptools.data.synthetic.TEST_SEEDS``, never used for
+training) a scene is rendered at ``--size`` and the network estimates the depth of one
+reference view from it and its ``--views - 1`` best source views (pair.txt order). Metrics are
+computed on GT-valid pixels: mean absolute error (mm) and the share within 1, 2 and 4 mm.
+
+Example:
+    python benchmarks/heldout_depth.py --scenes 10 --size 640x480 --views 5 --planes 96
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from cvptools.data.synthetic import TEST_SEEDS, make_scene
+from cvptools.models import CVPMVSNet
+from cvptools.pipeline.evaluate import depth_metrics
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", default=None, help="checkpoint (default: bundled weights)")
+    p.add_argument("--scenes", type=int, default=10, help="number of test scenes")
+    p.add_argument("--size", default="640x480", help="WxH in pixels")
+    p.add_argument("--views", type=int, default=5, help="views per sample incl. reference")
+    p.add_argument("--planes", type=int, default=96, help="coarse planes")
+    p.add_argument("--levels", default="auto", help="pyramid levels or 'auto'")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    p.add_argument("--ref-view", type=int, default=24, help="reference view id in the 49-view rig")
+    p.add_argument("--json", default=None, help="write the per-scene and pooled table here")
+    args = p.parse_args()
+    w, h = (int(x) for x in args.size.split("x"))
+    levels = args.levels if args.levels == "auto" else int(args.levels)
+    overrides = dict(levels=levels, coarse_planes=args.planes, precision=args.precision)
+    if args.weights:
+        net = CVPMVSNet.load(args.weights)
+        import dataclasses
+
+        tuned = CVPMVSNet(dataclasses.replace(net.config, **overrides))
+        tuned.load_state_dict(net.state_dict())
+        net = tuned.eval()
+    else:
+        net = CVPMVSNet.pretrained(**overrides)
+    rows, pooled_err, pooled_n, pooled_within = [], 0.0, 0, np.zeros(3)
+    t_net = 0.0
+    print(f"{'seed':>6} {'mae mm':>8} {'<1mm':>7} {'<2mm':>7} {'<4mm':>7} {'s/view':>7}")
+    for i in range(args.scenes):
+        seed = TEST_SEEDS[i]
+        scene = make_scene(seed, width=w, height=h, num_views=49, point_spacing=None)
+        ref = args.ref_view
+        srcs = [s for s, _ in scene.pairs[ref]][: args.views - 1]
+        ids = [ref, *srcs]
+        images = scene.images[ids][None]
+        K = scene.intrinsics[ids][None].float()
+        E = scene.extrinsics[ids][None].float()
+        dmin = scene.depth_min[ref : ref + 1].float()
+        dmax = scene.depth_max[ref : ref + 1].float()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = net(images, K, E, dmin, dmax)
+        dt = time.perf_counter() - t0
+        t_net += dt
+        m = depth_metrics(out.depth[0], scene.depths[ref])
+        rows.append({"seed": seed, "seconds": dt, **m})
+        n = m["valid_pixels"]
+        pooled_n += n
+        pooled_err += m["abs_error_sum"]
+        pooled_within += n * np.array([m["within_1"], m["within_2"], m["within_4"]])
+        print(f"{seed:>6} {m['mae']:>8.3f} {m['within_1']:>7.3f} {m['within_2']:>7.3f} "
+              f"{m['within_4']:>7.3f} {dt:>7.2f}", flush=True)
+    pooled = {
+        "mae": pooled_err / max(pooled_n, 1),
+        "within_1": pooled_within[0] / max(pooled_n, 1),
+        "within_2": pooled_within[1] / max(pooled_n, 1),
+        "within_4": pooled_within[2] / max(pooled_n, 1),
+        "seconds_per_view": t_net / max(args.scenes, 1),
+    }
+    print(f"{'pooled':>6} {pooled['mae']:>8.3f} {pooled['within_1']:>7.3f} "
+          f"{pooled['within_2']:>7.3f} {pooled['within_4']:>7.3f} "
+          f"{pooled['seconds_per_view']:>7.2f}")
+    if args.json:
+        from cvptools._atomic import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps({"args": vars(args), "scenes": rows,
+                                                 "pooled": pooled}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
