@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/cvptools plan --size 640x480
+	$(VENV)/bin/cvptools demo
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

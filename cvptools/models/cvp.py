@@ -145,6 +145,11 @@ class CVPMVSNet(nn.Module):
         feature_net: optional replacement feature extractor ``(N, 3, H, W) -> (N, F, H, W)``.
         regularizer: optional replacement 3D CNN ``(B, F, M, H, W) -> (B, M, H, W)``.
 
+    In inference (autograd off) each view's features are computed when the cost volume needs
+    them and the layers take their faster tiled paths (see :class:`~cvptools.layers.FeatureNet`
+    and :class:`~cvptools.layers.CostRegularization3D`): same results up to float rounding,
+    with peak memory independent of the number of views.
+
     Input sizes: ``H`` and ``W`` must be divisible by ``2^levels`` (every level halves, and
     the 3D CNN's stride-2 stage needs an even coarsest size). Other sizes are refused with a
     message naming the nearest valid crop; the network never pads silently.
@@ -271,7 +276,8 @@ class CVPMVSNet(nn.Module):
             cams_l = cams.scale(0.5**level) if level else cams
             ref_l = cams_l.view(0)
             srcs_l = cams_l[:, 1:]
-            feats = self._features(pyramid[level])
+            # Inference computes each view's features when the cost volume needs them.
+            feats = self._features(pyramid[level]) if torch.is_grad_enabled() else None
             if depth is None:
                 hyp = plane_hypotheses(
                     depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes
@@ -280,7 +286,16 @@ class CVPMVSNet(nn.Module):
             else:
                 up = upsample_depth(depth)
                 hyp, rng = self.residual(up, ref_l, srcs_l)
-            cost = variance_cost_volume(feats[:, 0], feats[:, 1:], ref_l, srcs_l, hyp)
+            if feats is not None:
+                cost = variance_cost_volume(feats[:, 0], feats[:, 1:], ref_l, srcs_l, hyp)
+            else:  # one view at a time: peak memory does not grow with V
+                x = pyramid[level]
+                cost = variance_cost_volume(
+                    self._features(x[:, :1])[:, 0],
+                    (self._features(x[:, i:i + 1])[:, 0] for i in range(1, V)),
+                    ref_l, srcs_l, hyp,
+                )
+                del x
             del feats
             logits = self._regularize(cost)
             del cost
@@ -328,8 +343,18 @@ class CVPMVSNet(nn.Module):
         net = cls(config)
         try:
             net.load_state_dict(payload["state_dict"], strict=True)
-        except RuntimeError as exc:
-            raise ValueError(f"{path}: weights do not match the network: {exc}") from None
+        except RuntimeError:
+            theirs, ours = set(payload["state_dict"]), set(net.state_dict())
+            missing, unexpected = sorted(ours - theirs), sorted(theirs - ours)
+            detail = (
+                f"{len(missing)} missing (first {missing[0]!r})" if missing
+                else f"{len(unexpected)} unexpected (first {unexpected[0]!r})" if unexpected
+                else "shape of " + next(
+                    (repr(k) for k, v in net.state_dict().items()
+                     if tuple(payload["state_dict"][k].shape) != tuple(v.shape)), "a tensor"
+                ) + " differs"
+            )
+            raise ValueError(f"{path}: weights do not match the network: {detail}") from None
         return net
 
     @classmethod

@@ -1,0 +1,53 @@
+"""Whole-scene pipelines: depth inference, depth-map fusion, evaluation, the demo.
+
+Modules:
+    infer: per-view depth and confidence maps of scenes (resumable, torchrun-aware).
+    fuse: geometric-consistency fusion of depth maps into a coloured PLY.
+    evaluate: depth-map metrics and the DTU point-cloud protocol.
+    reconstruct: infer + fuse + evaluate in one call.
+    demo: the embedded default (a held-out synthetic scene, bundled weights).
+
+Example:
+    >>> from cvptools.pipeline import load_model, infer_scenes, fuse_depth_maps
+    >>> net = load_model()                      # bundled weights
+    >>> infer_scenes("dtu/scan1", "out", net)
+    >>> fuse_depth_maps("out/scan1", "out/scan1.ply")
+"""
+
+from cvptools.pipeline.evaluate import (
+    depth_metrics,
+    evaluate_depth_dir,
+    evaluate_dtu,
+    evaluate_point_cloud,
+    point_cloud_metrics,
+    reduce_min_spacing,
+)
+from cvptools.pipeline.fuse import PRESETS, FusionParams, fuse_depth_maps, fusion_params
+from cvptools.pipeline.infer import (
+    discover_scenes,
+    infer_scene,
+    infer_scenes,
+    load_model,
+    plan_input,
+)
+from cvptools.pipeline.reconstruct import reconstruct, reconstruct_scene
+
+__all__ = [
+    "PRESETS",
+    "FusionParams",
+    "depth_metrics",
+    "discover_scenes",
+    "evaluate_depth_dir",
+    "evaluate_dtu",
+    "evaluate_point_cloud",
+    "fuse_depth_maps",
+    "fusion_params",
+    "infer_scene",
+    "infer_scenes",
+    "load_model",
+    "plan_input",
+    "point_cloud_metrics",
+    "reconstruct",
+    "reconstruct_scene",
+    "reduce_min_spacing",
+]

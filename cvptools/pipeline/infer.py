@@ -1,0 +1,562 @@
+"""Depth inference over whole scenes: per reference view, depth and confidence PFMs.
+
+Output layout of one scene ``OUT/{scene}/`` (an MVSNet-layout scene itself, so fusion and
+evaluation read it like any other scene)::
+
+    depth_est/{id:08d}.pfm         depth (camera-frame z, scene unit) at inference resolution
+    confidence/{id:08d}.pfm        probability mass of the 4 hypotheses around the estimate
+    previews/{id:08d}_depth.png    colour-mapped depth (viridis, 1st..99th percentile)
+    previews/{id:08d}_confidence.png   colour-mapped confidence (magma, 0..1)
+    images/{id:08d}.png            the reference image at inference resolution
+    cams/{id:08d}_cam.txt          its camera, intrinsics rescaled and cropped like the image
+    pair.txt                       the scene's pair.txt
+    infer.json                     settings (size, crop, levels, model) and timings
+
+Every file is written atomically. A view is *finished* when both PFMs exist: the depth PFM is
+written first and the confidence PFM last, after the previews, image and camera, so an
+interrupted run is resumed by running it again (finished views are skipped unless
+``overwrite``).
+
+Input size: with ``size`` the images are resized (bilinear, antialiased; intrinsics with the
+half-pixel rule of :func:`~cvptools.geometry.camera.scale_intrinsics`). The network needs
+``H`` and ``W`` divisible by ``2^levels``; other sizes are cropped to the largest such size,
+centred by default (``crop="center"``: ``top = (H - H') // 2``, ``left = (W - W') // 2``) or
+at the top-left corner (``crop="top-left"``), with the principal point shifted accordingly
+(:meth:`~cvptools.geometry.camera.Camera.crop`).
+
+Multi-process inference: under ``torchrun`` (environment variables ``RANK``, ``WORLD_SIZE``,
+``LOCAL_RANK``) rank ``r`` handles the views ``r::world_size`` of each scene; no process group
+is needed. Only rank 0 prints, shows progress and writes ``pair.txt`` and ``infer.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cvptools._atomic import atomic_write_text
+from cvptools.data.io import write_cam_txt, write_image, write_pair_txt, write_pfm
+from cvptools.data.scene import MVSScene
+from cvptools.geometry.camera import crop_intrinsics, scale_intrinsics
+from cvptools.geometry.sampling import plan_pyramid
+from cvptools.models.cvp import PRECISIONS, CVPConfig, CVPMVSNet
+
+__all__ = [
+    "CROP_MODES",
+    "InputPlan",
+    "InferenceResult",
+    "bundled_weights_path",
+    "discover_scenes",
+    "distributed_env",
+    "infer_scene",
+    "infer_scenes",
+    "load_model",
+    "open_scenes",
+    "plan_input",
+    "read_infer_settings",
+    "resolve_device",
+    "scene_image_size",
+    "view_paths",
+]
+
+#: Accepted values of the ``crop`` argument.
+CROP_MODES = ("center", "top-left")
+
+#: Name of the settings/timings file written into each scene's output folder.
+INFER_JSON = "infer.json"
+
+
+# ------------------------------------------------------------------------------ environment
+def distributed_env() -> tuple[int, int, int]:
+    """``(rank, world_size, local_rank)`` from torchrun's environment (``0, 1, 0`` without).
+
+    Raises:
+        ValueError: when the variables are malformed or ``rank`` is not in ``[0, world)``.
+    """
+    try:
+        rank = int(os.environ.get("RANK", "0"))
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        local = int(os.environ.get("LOCAL_RANK", str(rank)))
+    except ValueError:
+        raise ValueError("RANK / WORLD_SIZE / LOCAL_RANK must be integers") from None
+    if world < 1 or not 0 <= rank < world:
+        raise ValueError(f"need 0 <= RANK < WORLD_SIZE, got RANK={rank} WORLD_SIZE={world}")
+    return rank, world, local
+
+
+def resolve_device(name: str | torch.device | None = "auto", local_rank: int = 0) -> torch.device:
+    """The torch device for ``name``: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``.
+
+    ``"cuda"`` without an index picks ``cuda:{local_rank % device_count}`` (one GPU per
+    torchrun process).
+
+    Raises:
+        ValueError: for an unknown name or CUDA requested but not available.
+    """
+    if isinstance(name, torch.device):
+        return name
+    name = "auto" if name is None else str(name).strip().lower()
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cpu":
+        return torch.device("cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: CUDA is not available on this machine "
+                             "(use --device cpu)")
+        if name == "cuda":
+            return torch.device("cuda", local_rank % torch.cuda.device_count())
+        try:
+            return torch.device(name)
+        except RuntimeError:
+            raise ValueError(f"--device {name!r} is not a valid device") from None
+    raise ValueError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+
+
+# ------------------------------------------------------------------------------ model
+def bundled_weights_path() -> Path:
+    """Path of the bundled weights ``cvptools/weights/cvp_synthetic.pt`` (may not exist)."""
+    return Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
+
+
+def load_model(
+    weights: str | os.PathLike | None = None,
+    legacy: bool = False,
+    levels: int | str = "auto",
+    planes: int | None = None,
+    precision: str = "fp32",
+    device: torch.device | str = "cpu",
+) -> CVPMVSNet:
+    """The network for inference, in eval mode on ``device``.
+
+    Args:
+        weights: a checkpoint file; None = the bundled weights (:meth:`CVPMVSNet.pretrained`).
+            Read with :func:`cvptools.models.released.load_any_checkpoint`, so both cvptools
+            checkpoints and the released CVP-MVSNet format work (a released checkpoint runs
+            with the released numerics).
+        legacy: force the released implementation's numerics (DESIGN.md section 4).
+        levels: pyramid levels including the input, or ``"auto"`` (coarsest near 80x64).
+        planes: coarse fronto-parallel planes ``M`` (even). None: 96 (the paper's evaluation
+            setting), except in legacy numerics, where the checkpoint's own count is kept (48
+            for released checkpoints).
+        precision: ``"fp32"`` or ``"bf16"``.
+        device: where the network runs.
+
+    Raises:
+        FileNotFoundError: the checkpoint (or the bundled weights) is missing.
+        ValueError: an unreadable or incompatible checkpoint, or bad settings.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision must be one of {PRECISIONS}, got {precision!r}")
+    if levels != "auto":
+        try:
+            levels = int(levels)
+        except (TypeError, ValueError):
+            raise ValueError(f"--levels must be 'auto' or an integer, got {levels!r}") from None
+    overrides: dict = {"levels": levels, "precision": precision}
+    if planes is not None:
+        overrides["coarse_planes"] = int(planes)
+    CVPConfig(**overrides)  # validate the overrides before touching any file
+    if weights is None:
+        if legacy:
+            raise ValueError("--legacy needs --weights (a released-format checkpoint)")
+        path = bundled_weights_path()
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"bundled weights {path} are not installed yet; pass --weights CHECKPOINT"
+            )
+        net = CVPMVSNet.pretrained()
+    else:
+        path = Path(weights)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+        from cvptools.models.released import load_any_checkpoint
+
+        net = load_any_checkpoint(path, True if legacy else None)
+    if planes is None and getattr(net.config, "legacy", None) is None:
+        overrides["coarse_planes"] = 96
+    # These fields are read at forward time, so replacing the config is enough.
+    net.config = dataclasses.replace(net.config, **overrides)
+    return net.to(device).eval()
+
+
+# ------------------------------------------------------------------------------ scenes
+def discover_scenes(path: str | os.PathLike) -> list[Path]:
+    """Scene folders (holding ``pair.txt``) under ``path``.
+
+    Accepted: one MVSNet-layout scene (``images/``, ``cams/``, ``pair.txt``; also imported
+    COLMAP scenes), a folder of scenes (DTU test layout ``scan{n}/``, Tanks and Temples
+    ``{scene}/``), or a folder of such folders (Tanks and Temples ``intermediate/``,
+    ``advanced/``). Scenes are sorted by path.
+
+    Raises:
+        FileNotFoundError: ``path`` is missing or holds no scene.
+        ValueError: ``path`` is a file, or two scenes share a name.
+    """
+    root = Path(path)
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: no such folder")
+    if not root.is_dir():
+        raise ValueError(f"{root}: is a file, expected a scene folder or a folder of scenes")
+    if (root / "pair.txt").is_file():
+        return [root]
+    if (root / "images").is_dir() or (root / "cams").is_dir():
+        raise FileNotFoundError(f"{root / 'pair.txt'}: pair.txt missing (MVSNet layout needs "
+                                "images/, cams/ and pair.txt)")
+    found = sorted(p for p in root.iterdir() if p.is_dir() and (p / "pair.txt").is_file())
+    if not found:
+        found = sorted(
+            q for p in root.iterdir() if p.is_dir() for q in p.iterdir()
+            if q.is_dir() and (q / "pair.txt").is_file()
+        )
+    if not found:
+        raise FileNotFoundError(
+            f"{root}: neither a scene (images/, cams/, pair.txt) nor a folder of scenes"
+        )
+    names = [p.name for p in found]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"{root}: several scenes are named {dup[0]!r}; outputs would collide")
+    return found
+
+
+def scene_image_size(scene: MVSScene) -> tuple[int, int]:
+    """``(H, W)`` shared by all views of ``scene`` (read from the image headers).
+
+    Raises:
+        ValueError: naming two views of different sizes.
+    """
+    try:
+        return scene.image_size()
+    except ValueError as exc:
+        raise ValueError(f"{exc}; all views of a scene must share one image size") from None
+
+
+@dataclass(frozen=True)
+class InputPlan:
+    """How a scene's images become network inputs.
+
+    Attributes:
+        source_size: ``(H, W)`` of the scene's images (px).
+        resized: ``(H, W)`` after resizing (equal to ``source_size`` without ``size``).
+        crop: ``(top, left, height, width)`` in resized pixels.
+        levels: pyramid levels including the input.
+    """
+
+    source_size: tuple[int, int]
+    resized: tuple[int, int]
+    crop: tuple[int, int, int, int]
+    levels: int
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(H, W)`` of the network input (the crop's size)."""
+        return self.crop[2], self.crop[3]
+
+    def to_dict(self) -> dict:
+        """JSON form."""
+        return {"source_size": list(self.source_size), "resized": list(self.resized),
+                "crop": list(self.crop), "levels": self.levels}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> InputPlan:
+        """Inverse of :meth:`to_dict`."""
+        return cls(tuple(d["source_size"]), tuple(d["resized"]), tuple(d["crop"]),
+                   int(d["levels"]))
+
+    def transform_intrinsics(self, intrinsics: torch.Tensor) -> torch.Tensor:
+        """``(..., 3, 3)`` intrinsics of the source image -> those of the network input."""
+        (h, w), (th, tw) = self.source_size, self.resized
+        K = intrinsics
+        if (th, tw) != (h, w):
+            K = scale_intrinsics(K, (tw / w, th / h))
+        return crop_intrinsics(K, self.crop[0], self.crop[1])
+
+
+def plan_input(
+    height: int,
+    width: int,
+    size: tuple[int, int] | None = None,
+    levels: int | str = "auto",
+    crop: str = "center",
+) -> InputPlan:
+    """Resize and crop so the input fits a ``levels``-level pyramid.
+
+    Args:
+        height: source image height ``H`` (px).
+        width: source image width ``W`` (px).
+        size: optional target ``(height, width)`` of the resize (px).
+        levels: pyramid levels including the input, or ``"auto"``
+            (:func:`~cvptools.geometry.plan_pyramid`, re-checked on the cropped size).
+        crop: ``"center"`` or ``"top-left"`` placement of the crop to a multiple of
+            ``2^levels``.
+
+    Raises:
+        ValueError: a bad ``crop`` or ``levels``, or an image too small for the pyramid.
+    """
+    if crop not in CROP_MODES:
+        raise ValueError(f"--crop must be one of {CROP_MODES}, got {crop!r}")
+    th, tw = (int(height), int(width)) if size is None else (int(size[0]), int(size[1]))
+    if th < 1 or tw < 1:
+        raise ValueError(f"--size must be positive, got {tw}x{th}")
+
+    def resolve(h: int, w: int) -> int:
+        return plan_pyramid(h, w) if levels == "auto" else int(levels)
+
+    n = resolve(th, tw)
+    if n < 1:
+        raise ValueError(f"--levels must be >= 1, got {levels}")
+    for _ in range(4):  # auto levels of the cropped size may differ: iterate to a fixed point
+        f = 2**n
+        ch, cw = th - th % f, tw - tw % f
+        if ch < f or cw < f:
+            raise ValueError(
+                f"image size {tw}x{th} is too small for {n} pyramid levels (needs at least "
+                f"{f}x{f}); use fewer --levels or a larger --size"
+            )
+        m = resolve(ch, cw)
+        if m == n:
+            break
+        n = m
+    f = 2**n
+    ch, cw = th - th % f, tw - tw % f
+    top, left = ((th - ch) // 2, (tw - cw) // 2) if crop == "center" else (0, 0)
+    return InputPlan((int(height), int(width)), (th, tw), (top, left, ch, cw), n)
+
+
+def view_paths(out_dir: str | os.PathLike, view_id: int) -> dict[str, Path]:
+    """The files :func:`infer_scene` writes for one view (keys ``depth``, ``confidence``,
+    ``depth_preview``, ``confidence_preview``, ``image``, ``cam``)."""
+    d = Path(out_dir)
+    name = f"{int(view_id):08d}"
+    return {
+        "depth": d / "depth_est" / f"{name}.pfm",
+        "confidence": d / "confidence" / f"{name}.pfm",
+        "depth_preview": d / "previews" / f"{name}_depth.png",
+        "confidence_preview": d / "previews" / f"{name}_confidence.png",
+        "image": d / "images" / f"{name}.png",
+        "cam": d / "cams" / f"{name}_cam.txt",
+    }
+
+
+def _colourise(values: np.ndarray, lo: float, hi: float, cmap: str) -> np.ndarray:
+    """``(H, W)`` -> ``(H, W, 3)`` float RGB; non-finite values are grey."""
+    import matplotlib
+
+    ok = np.isfinite(values)
+    t = np.clip((np.where(ok, values, lo) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    rgb = matplotlib.colormaps[cmap](t)[..., :3]
+    rgb[~ok] = 0.5
+    return rgb
+
+
+def _depth_limits(depth: np.ndarray, fallback: tuple[float, float]) -> tuple[float, float]:
+    ok = np.isfinite(depth) & (depth > 0)
+    if not ok.any():
+        return fallback
+    lo, hi = np.percentile(depth[ok], [1.0, 99.0])
+    return (float(lo), float(hi)) if hi > lo else fallback
+
+
+@dataclass
+class InferenceResult:
+    """What :func:`infer_scene` did.
+
+    Attributes:
+        scene: the scene's name.
+        out_dir: ``OUT/{scene}``.
+        plan: the :class:`InputPlan`.
+        computed: view ids run through the network by this process.
+        skipped: view ids already finished (resumed run).
+        seconds: wall time of the network passes (s).
+    """
+
+    scene: str
+    out_dir: Path
+    plan: InputPlan
+    computed: list[int] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def seconds_per_view(self) -> float:
+        """Mean wall time per computed view (s), NaN when none was computed."""
+        return self.seconds / len(self.computed) if self.computed else float("nan")
+
+
+def _settings(plan: InputPlan, model: CVPMVSNet, num_views: int, weights: str | None) -> dict:
+    return {
+        "plan": plan.to_dict(),
+        "num_views": int(num_views),
+        "model": model.config.to_dict(),
+        "weights": str(Path(weights).resolve()) if weights else "bundled",
+    }
+
+
+def infer_scene(
+    scene: MVSScene | str | os.PathLike,
+    out_root: str | os.PathLike,
+    model: CVPMVSNet,
+    num_views: int = 5,
+    size: tuple[int, int] | None = None,
+    crop: str = "center",
+    device: torch.device | str | None = None,
+    overwrite: bool = False,
+    rank: int = 0,
+    world_size: int = 1,
+    progress: bool = True,
+    view_ids: Sequence[int] | None = None,
+    weights_name: str | None = None,
+) -> InferenceResult:
+    """Depth and confidence of every view of one scene (see the module docstring).
+
+    Args:
+        scene: an :class:`~cvptools.data.scene.MVSScene` or its folder.
+        out_root: output root; the scene goes to ``out_root/{scene.name}``.
+        model: the network (eval mode); its ``config.levels`` may be ``"auto"``.
+        num_views: views per reference, reference included (source views repeat when
+            ``pair.txt`` lists fewer).
+        size: optional resize target ``(height, width)`` in px.
+        crop: ``"center"`` or ``"top-left"`` (see :func:`plan_input`).
+        device: where the inputs go; None = the model's device.
+        overwrite: recompute finished views (and accept changed settings).
+        rank: this process's rank; it handles views ``rank::world_size``.
+        world_size: number of processes.
+        progress: tqdm bar over the views (rank 0 only).
+        view_ids: restrict to these views (default: all views of ``pair.txt``).
+        weights_name: recorded in ``infer.json`` (settings check on resume).
+
+    Returns:
+        An :class:`InferenceResult`.
+
+    Raises:
+        FileNotFoundError / ValueError: a malformed scene (missing cameras, bad depth ranges,
+            images of different sizes), or an output folder holding results of other settings
+            without ``overwrite``.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(scene, MVSScene):
+        scene = MVSScene(scene)
+    if int(num_views) < 2:
+        raise ValueError(f"--views must be >= 2 (the reference and a source), got {num_views}")
+    height, width = scene_image_size(scene)
+    levels = model.config.levels
+    plan = plan_input(height, width, size, levels, crop)
+    if device is None:
+        device = next(model.parameters()).device
+    device = torch.device(device)
+    out_dir = Path(out_root) / scene.name
+    settings = json.loads(json.dumps(_settings(plan, model, num_views, weights_name)))
+    meta_path = out_dir / INFER_JSON
+    if meta_path.is_file() and not overwrite:
+        try:
+            old = json.loads(meta_path.read_text())
+        except (OSError, ValueError):
+            old = None
+        if isinstance(old, dict):
+            diff = [k for k in settings if old.get(k) != settings[k]]
+            if diff:
+                raise ValueError(
+                    f"{out_dir}: holds results inferred with other settings ({', '.join(diff)} "
+                    "differ); pass --overwrite to recompute, or choose another --out"
+                )
+    ids = scene.view_ids if view_ids is None else [scene.view(v).id for v in view_ids]
+    mine = ids[rank::world_size]
+    if rank == 0:
+        write_pair_txt(out_dir / "pair.txt",
+                       {v.id: list(zip(v.source_ids, v.scores)) for v in scene.views})
+        meta = {**settings, "source": str(scene.root.resolve())}
+        atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
+    result = InferenceResult(scene.name, out_dir, plan)
+    bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0),
+               leave=False)
+    (th, tw), crop_box = plan.resized, plan.crop
+    for vid in bar:
+        paths = view_paths(out_dir, vid)
+        if not overwrite and paths["depth"].is_file() and paths["confidence"].is_file():
+            if not (paths["cam"].is_file() and paths["image"].is_file()):
+                sample = scene.sample(vid, 1, size=(th, tw), crop=crop_box)
+                _write_view_inputs(scene, vid, plan, sample, paths)
+            result.skipped.append(vid)
+            continue
+        sample = scene.sample(vid, int(num_views) - 1, size=(th, tw), crop=crop_box)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            out = model(
+                sample["images"][None].to(device),
+                sample["intrinsics"][None].to(device),
+                sample["extrinsics"][None].to(device),
+                sample["depth_min"][None].to(device),
+                sample["depth_max"][None].to(device),
+            )
+        depth = out.depth[0].float().cpu().numpy()
+        conf = out.confidence[0].float().cpu().numpy()
+        result.seconds += time.perf_counter() - t0
+        _write_view_inputs(scene, vid, plan, sample, paths)
+        dmin, dmax = scene.depth_range(vid)
+        write_pfm(paths["depth"], depth)
+        write_image(paths["depth_preview"],
+                    _colourise(depth, *_depth_limits(depth, (dmin, dmax)), "viridis"))
+        write_image(paths["confidence_preview"], _colourise(conf, 0.0, 1.0, "magma"))
+        write_pfm(paths["confidence"], conf)  # last: marks the view finished
+        result.computed.append(vid)
+    bar.close()
+    if rank == 0 and result.computed:
+        timing = {"seconds": result.seconds, "views": len(result.computed),
+                  "seconds_per_view": result.seconds_per_view, "world_size": world_size,
+                  "device": str(device)}
+        meta = {**settings, "source": str(scene.root.resolve()), "timing": timing}
+        atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
+    return result
+
+
+def _write_view_inputs(scene: MVSScene, vid: int, plan: InputPlan, sample: dict,
+                       paths: dict[str, Path]) -> None:
+    """The reference image and camera at inference resolution (float64 intrinsics)."""
+    cam = scene.cam_file(vid)
+    K = plan.transform_intrinsics(torch.from_numpy(cam.intrinsics)).numpy()
+    write_image(paths["image"], sample["images"][0].permute(1, 2, 0).numpy())
+    write_cam_txt(paths["cam"], K, cam.extrinsics, cam.depth_min, cam.depth_interval,
+                  cam.num_depth, cam.depth_max)
+
+
+def infer_scenes(
+    path: str | os.PathLike,
+    out_root: str | os.PathLike,
+    model: CVPMVSNet,
+    **kwargs,
+) -> list[InferenceResult]:
+    """:func:`infer_scene` over every scene :func:`discover_scenes` finds under ``path``.
+
+    All scenes are opened (and so validated) before any inference starts.
+    """
+    scenes = open_scenes(path)
+    return [infer_scene(s, out_root, model, **kwargs) for s in scenes]
+
+
+def open_scenes(path: str | os.PathLike) -> list[MVSScene]:
+    """Open and validate (cameras, pairs, equal image sizes) every scene under ``path``."""
+    scenes = [MVSScene(p) for p in discover_scenes(path)]
+    for s in scenes:
+        scene_image_size(s)
+    return scenes
+
+
+def read_infer_settings(out_dir: str | os.PathLike) -> dict | None:
+    """The ``infer.json`` of a scene's output folder, or None when there is none."""
+    p = Path(out_dir) / INFER_JSON
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except ValueError:
+        raise ValueError(f"{p}: not valid JSON") from None

@@ -1,0 +1,223 @@
+"""Scene inference: input planning, scene discovery, ranks, resumption, every promised file.
+
+The network is randomly initialised (the bundled weights are tested, when installed, in
+``test_bundled_weights_accuracy``): these tests check the plumbing, not the depth quality.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cvptools.cli import main
+from cvptools.data.io import read_cam_txt, read_image, read_pair_txt, read_pfm
+from cvptools.geometry.camera import Camera
+from cvptools.pipeline.infer import (
+    bundled_weights_path,
+    discover_scenes,
+    infer_scene,
+    load_model,
+    plan_input,
+    view_paths,
+)
+
+
+# ------------------------------------------------------------------------------ planning
+def test_plan_input_centre_and_top_left_crops():
+    p = plan_input(130, 167, levels=2)  # 2^2 = 4: 128 x 164
+    assert p.crop == (1, 1, 128, 164) and p.levels == 2 and p.resized == (130, 167)
+    assert plan_input(130, 167, levels=2, crop="top-left").crop == (0, 0, 128, 164)
+    # Auto levels as in the paper: 1600x1200 -> 5 levels, cropped to 1600x1184, centred.
+    auto = plan_input(1200, 1600)
+    assert auto.levels == 5 and auto.crop == (8, 0, 1184, 1600)
+    with pytest.raises(ValueError, match="too small"):
+        plan_input(12, 40, levels=4)
+    with pytest.raises(ValueError, match="--crop"):
+        plan_input(128, 160, crop="middle")
+
+
+def test_plan_input_intrinsics_follow_resize_then_crop():
+    K = torch.tensor([[300.0, 0.5, 80.2], [0, 310.0, 61.7], [0, 0, 1]], dtype=torch.float64)
+    p = plan_input(128, 160, size=(70, 90), levels=2)
+    assert p.resized == (70, 90) and p.crop == (1, 1, 68, 88)
+    expect = Camera(K[None], torch.eye(4, dtype=torch.float64)[None], 128, 160).resize(
+        70, 90).crop(1, 1, 68, 88).intrinsics[0]
+    assert torch.allclose(p.transform_intrinsics(K), expect, atol=1e-12)
+    # Half-pixel rule by hand: cx' = s (cx + 0.5) - 0.5 - left.
+    sx = 90 / 160
+    assert p.transform_intrinsics(K)[0, 2].item() == pytest.approx(sx * (80.2 + 0.5) - 0.5 - 1)
+
+
+def test_discover_scenes_layouts(tmp_path):
+    def scene(path: Path) -> Path:
+        path.mkdir(parents=True)
+        (path / "pair.txt").write_text("0\n")
+        return path
+
+    single = scene(tmp_path / "one" / "scan1")
+    assert discover_scenes(single) == [single]
+    scene(tmp_path / "one" / "scan4")
+    assert [p.name for p in discover_scenes(tmp_path / "one")] == ["scan1", "scan4"]
+    fam = scene(tmp_path / "tnt" / "intermediate" / "Family")
+    aud = scene(tmp_path / "tnt" / "advanced" / "Auditorium")
+    assert discover_scenes(tmp_path / "tnt") == [aud, fam]
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        discover_scenes(tmp_path / "missing")
+    (tmp_path / "file.txt").write_text("x")
+    with pytest.raises(ValueError, match="is a file"):
+        discover_scenes(tmp_path / "file.txt")
+    (tmp_path / "half" / "images").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="pair.txt missing"):
+        discover_scenes(tmp_path / "half")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="neither a scene"):
+        discover_scenes(tmp_path / "empty")
+
+
+# ------------------------------------------------------------------------------ inference
+@pytest.fixture(scope="module")
+def inferred(scene3, random_checkpoint, tmp_path_factory):
+    """The 3-view scene inferred by two simulated torchrun ranks."""
+    out = tmp_path_factory.mktemp("infer")
+    net = load_model(random_checkpoint, planes=8)
+    r0 = infer_scene(scene3, out, net, num_views=2, rank=0, world_size=2, progress=False,
+                     weights_name=str(random_checkpoint))
+    r1 = infer_scene(scene3, out, net, num_views=2, rank=1, world_size=2, progress=False,
+                     weights_name=str(random_checkpoint))
+    return out, r0, r1
+
+
+def test_ranks_split_the_views(inferred):
+    _, r0, r1 = inferred
+    assert r0.computed == [0, 2] and r1.computed == [1]
+    assert r0.skipped == r1.skipped == []
+
+
+def test_every_promised_file(inferred, scene3):
+    out, r0, _ = inferred
+    d = out / "scene3"
+    assert read_pair_txt(d / "pair.txt") == read_pair_txt(scene3 / "pair.txt")
+    meta = json.loads((d / "infer.json").read_text())
+    assert meta["plan"]["crop"] == [0, 0, 128, 160] and meta["model"]["coarse_planes"] == 8
+    assert Path(meta["source"]) == scene3.resolve()
+    for vid in range(3):
+        f = view_paths(d, vid)
+        depth, conf = read_pfm(f["depth"]), read_pfm(f["confidence"])
+        assert depth.shape == conf.shape == (128, 160)
+        assert np.isfinite(depth).all() and (depth > 0).all()
+        assert (conf >= 0).all() and (conf <= 1 + 1e-6).all()
+        for key in ("depth_preview", "confidence_preview"):
+            assert read_image(f[key]).shape == (128, 160, 3)
+        # No resize, no crop: the cameras and images are the scene's own.
+        cam, orig = read_cam_txt(f["cam"]), read_cam_txt(scene3 / "cams" / f"{vid:08d}_cam.txt")
+        assert np.allclose(cam.intrinsics, orig.intrinsics, atol=1e-12)
+        assert np.allclose(cam.extrinsics, orig.extrinsics, atol=1e-12)
+        assert (cam.depth_min, cam.depth_max) == pytest.approx((orig.depth_min, orig.depth_max))
+        img = read_image(f["image"])
+        assert np.abs(img - read_image(scene3 / "images" / f"{vid:08d}.png")).max() < 1.5 / 255
+    assert not list(d.rglob(".*tmp*"))  # no temporary file left behind
+
+
+def test_cli_resumes_and_refuses_changed_settings(inferred, random_checkpoint, capsys):
+    out, _, _ = inferred
+    scene = Path(json.loads((out / "scene3" / "infer.json").read_text())["source"])
+    mtimes = {p: p.stat().st_mtime_ns for p in (out / "scene3" / "depth_est").iterdir()}
+    args = ["infer", str(scene), "--out", str(out), "--weights", str(random_checkpoint),
+            "--views", "2", "--planes", "8", "--quiet"]
+    assert main(args) == 0
+    assert "0 views computed, 3 already done" in capsys.readouterr().out
+    assert mtimes == {p: p.stat().st_mtime_ns for p in (out / "scene3" / "depth_est").iterdir()}
+    assert main(args[:-3] + ["--planes", "16", "--quiet"]) == 2
+    assert "other settings (model differ)" in capsys.readouterr().err
+
+
+def test_reconstruct_cli_fuses_and_evaluates(inferred, random_checkpoint, capsys):
+    out, _, _ = inferred
+    scene = Path(json.loads((out / "scene3" / "infer.json").read_text())["source"])
+    args = ["reconstruct", str(scene.parent), "--out", str(out), "--weights",
+            str(random_checkpoint), "--views", "2", "--planes", "8", "--quiet"]
+    assert main(args) == 0
+    table = capsys.readouterr().out
+    assert "scene3" in table and "depth MAE" in table
+    ply = out / "scene3.ply"
+    assert ply.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0")
+    m = json.loads((out / "scene3" / "metrics.json").read_text())
+    assert m["views_computed"] == 0 and m["views_skipped"] == 3
+    assert m["depth"]["valid_pixels"] > 0 and m["depth"]["mae"] > 0
+    assert m["cloud"]["num_gt"] > 0 and m["fusion"]["min_views"] == 2  # synthetic preset
+    for name in ("cloud_accuracy.ply", "cloud_completeness.ply"):
+        assert (out / "scene3" / "eval" / name).is_file()
+    assert "scene3" in json.loads((out / "metrics.json").read_text())["scenes"]
+
+
+def test_resize_and_crop_reach_the_written_cameras(scene3, random_checkpoint, tmp_path):
+    net = load_model(random_checkpoint, planes=8, levels=2)
+    r = infer_scene(scene3, tmp_path, net, num_views=2, size=(70, 90), view_ids=[0],
+                    progress=False)
+    assert r.plan.crop == (1, 1, 68, 88) and r.computed == [0]
+    f = view_paths(tmp_path / "scene3", 0)
+    assert read_pfm(f["depth"]).shape == (68, 88)
+    assert read_image(f["image"]).shape == (68, 88, 3)
+    orig = read_cam_txt(scene3 / "cams" / "00000000_cam.txt")
+    K = torch.from_numpy(orig.intrinsics)
+    expect = Camera(K[None], torch.eye(4, dtype=torch.float64)[None], 128, 160).resize(
+        70, 90).crop(1, 1, 68, 88).intrinsics[0].numpy()
+    assert np.allclose(read_cam_txt(f["cam"]).intrinsics, expect, atol=1e-12)
+
+
+@pytest.mark.skipif(not bundled_weights_path().is_file(),
+                    reason="bundled weights cvptools/weights/cvp_synthetic.pt not installed yet; "
+                           "bar: depth mean abs error < 10 mm (about one pixel of disparity) "
+                           "and > 50 % of pixels within 4 mm on a held-out 160x128 scene")
+def test_bundled_weights_accuracy(scene8, tmp_path):
+    from cvptools.pipeline.evaluate import evaluate_depth_dir
+
+    net = load_model(None)
+    infer_scene(scene8, tmp_path, net, num_views=5, progress=False)
+    m = evaluate_depth_dir(tmp_path / "scene8", scene8)["mean"]
+    assert m["mae"] < 10.0, m
+    assert m["within_4"] > 0.5, m
+
+
+def test_distributed_env_and_device(monkeypatch):
+    from cvptools.pipeline.infer import distributed_env, resolve_device
+
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
+        monkeypatch.delenv(k, raising=False)
+    assert distributed_env() == (0, 1, 0)
+    monkeypatch.setenv("RANK", "3")
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert distributed_env() == (3, 4, 1)
+    monkeypatch.setenv("RANK", "4")
+    with pytest.raises(ValueError, match="RANK < WORLD_SIZE"):
+        distributed_env()
+    assert resolve_device("cpu").type == "cpu"
+    with pytest.raises(ValueError, match="--device"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")
+
+
+RELEASED = (Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" / "official_cvp"
+            / "checkpoint_random_seed0.ckpt")
+
+
+@pytest.mark.skipif(not RELEASED.is_file(), reason="released-format fixture checkpoint absent")
+def test_released_checkpoint_with_legacy_numerics(scene3, tmp_path):
+    net = load_model(RELEASED, legacy=True)
+    assert net.config.legacy is not None and net.config.coarse_planes == 48  # its own count
+    r = infer_scene(scene3, tmp_path, net, num_views=3, view_ids=[1], progress=False,
+                    weights_name=str(RELEASED))
+    assert r.computed == [1]
+    depth = read_pfm(view_paths(tmp_path / "scene3", 1)["depth"])
+    assert depth.shape == (128, 160) and np.isfinite(depth).all()
+    meta = json.loads((tmp_path / "scene3" / "infer.json").read_text())
+    assert meta["model"]["legacy"]["variance"] is True
+    with pytest.raises(ValueError, match="--legacy needs --weights"):
+        load_model(None, legacy=True)

@@ -1,0 +1,163 @@
+"""Training loop: loss decreases, LR schedule, exact resume (epoch and mid-epoch), export."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from torch.utils.data import Dataset
+from train_helpers import differing, optimizer_equal, tiny_cfg
+
+from cvptools.models.cvp import CVPMVSNet
+from cvptools.training import PlaneSceneDataset, Trainer, load_checkpoint, train
+
+
+def rows(out, kind):
+    with open(out / "metrics.csv", newline="") as fh:
+        return [r for r in csv.DictReader(fh) if r["kind"] == kind]
+
+
+class Repeated(Dataset):
+    """One fixed item repeated: every batch is the same."""
+
+    def __init__(self, n=16):
+        self.item = PlaneSceneDataset(1, 32, 40, 2)[0]
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        return {k: v.clone() for k, v in self.item.items()}
+
+
+def test_steps_decrease_loss_on_fixed_batch(tmp_path):
+    cfg = tiny_cfg(batch_size=2, lr=1e-3, max_steps_per_epoch=8)
+    res = Trainer(cfg, tmp_path, train_set=Repeated(), progress=False, quiet=True).fit()
+    assert res.global_step == 8 and res.interrupted is None
+    losses = [float(r["loss"]) for r in rows(tmp_path, "train")]
+    assert len(losses) == 8
+    # the same batch every step: Adam must bring the loss well down
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert sum(losses[-3:]) < sum(losses[:3])
+
+
+def test_lr_schedule_follows_paper_milestones(tmp_path):
+    cfg = tiny_cfg(epochs=22, batch_size=1, max_steps_per_epoch=1, val_scenes=0,
+                   milestones=(10, 12, 14, 20), gamma=0.5, lr=1e-3)
+    train(cfg, tmp_path, progress=False, quiet=True)
+    lrs = {int(r["epoch"]): float(r["lr"]) for r in rows(tmp_path, "train")}
+    # hand-written truth: lr halves after 10, 12, 14 and 20 completed epochs
+    expect = {e: 1e-3 for e in range(10)}
+    expect.update({10: 5e-4, 11: 5e-4, 12: 2.5e-4, 13: 2.5e-4})
+    expect.update({e: 1.25e-4 for e in range(14, 20)})
+    expect.update({20: 6.25e-5, 21: 6.25e-5})
+    assert lrs == pytest.approx(expect, rel=1e-12)
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert ck["epoch"] == 22 and ck["step"] == 0
+    assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(6.25e-5)
+
+
+def test_resume_after_epoch_is_bit_exact(tmp_path):
+    cfg = tiny_cfg(epochs=2, augment=True, max_steps_per_epoch=3)
+    train(cfg, tmp_path / "a", progress=False, quiet=True)
+    train(cfg.replace(epochs=1), tmp_path / "b", progress=False, quiet=True)
+    mid = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert (mid["epoch"], mid["step"], mid["global_step"]) == (1, 0, 3)
+    res = train(cfg, tmp_path / "b", resume="last", progress=False, quiet=True)
+    assert res.epochs_done == 2 and res.global_step == 6
+    A = load_checkpoint(tmp_path / "a" / "last.pt")
+    B = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert differing(A["state_dict"], B["state_dict"]) == []
+    assert optimizer_equal(A["optimizer"], B["optimizer"])
+    assert A["scheduler"] == B["scheduler"]
+    # the CSV of the resumed run has exactly the rows of the uninterrupted one
+    for kind in ("train", "val"):
+        ra, rb = rows(tmp_path / "a", kind), rows(tmp_path / "b", kind)
+        assert [r["global_step"] for r in ra] == [r["global_step"] for r in rb]
+        assert [r["loss"] for r in ra] == [r["loss"] for r in rb]
+    # final export reads back with CVPMVSNet.load and equals the trained weights
+    net = CVPMVSNet.load(tmp_path / "b" / "model.pt")
+    assert differing(net.state_dict(), B["state_dict"]) == []
+    assert net.config.precision == "fp32" and net.config.coarse_planes == 8
+
+
+class StopAfter(Trainer):
+    """Simulates a SIGTERM arriving during optimiser step ``k`` (counted from 1)."""
+
+    def __init__(self, *a, stop_at, **kw):
+        super().__init__(*a, **kw)
+        self.stop_at, self.calls = stop_at, 0
+
+    def _train_step(self, micro):
+        self.calls += 1
+        if self.calls == self.stop_at:
+            self._stop = "SIGTERM"
+        return super()._train_step(micro)
+
+
+def test_resume_mid_epoch_is_bit_exact(tmp_path):
+    cfg = tiny_cfg(epochs=2, max_steps_per_epoch=3, accumulate=2, batch_size=2,
+                   val_scenes=1)
+    train(cfg, tmp_path / "a", progress=False, quiet=True)
+    res = StopAfter(cfg, tmp_path / "b", stop_at=5, progress=False, quiet=True).fit()
+    assert res.interrupted == "SIGTERM" and res.global_step == 5 and res.model_path is None
+    ck = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert (ck["epoch"], ck["step"]) == (1, 2)
+    train(None, tmp_path / "b", resume="last", progress=False, quiet=True)
+    A = load_checkpoint(tmp_path / "a" / "last.pt")
+    B = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert differing(A["state_dict"], B["state_dict"]) == []
+    assert optimizer_equal(A["optimizer"], B["optimizer"])
+
+
+def test_fresh_run_refuses_existing_run_and_resume_checks_config(tmp_path):
+    cfg = tiny_cfg(max_steps_per_epoch=1)
+    train(cfg, tmp_path, progress=False, quiet=True)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(cfg, tmp_path, progress=False, quiet=True)
+    with pytest.raises(ValueError, match="lr"):
+        Trainer(None, tmp_path, resume="last", overrides={"lr": 0.5})
+    # epochs may change on resume (extending a run)
+    res = Trainer(None, tmp_path, resume="last", overrides={"epochs": 2}, progress=False,
+                  quiet=True).fit()
+    assert res.epochs_done == 2
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        Trainer(None, tmp_path / "nothing", resume="last")
+
+
+def test_validation_metrics_of_perfect_and_biased_depth(tmp_path):
+    """validate() against hand-computed metrics: a network replaced by a fixed offset."""
+    cfg = tiny_cfg(thresholds=(1.0, 2.0, 4.0))
+    tr = Trainer(cfg, tmp_path, progress=False, quiet=True)
+    tr._setup()
+
+    data = tr.val_data
+    gts = [data[(0, i)]["depth"] for i in range(len(data))]
+    offsets = torch.tensor([0.5, 1.5, 3.0, 10.0])  # per column band
+
+    def fake_forward(model, b):
+        d = b["depth"]
+        W = d.shape[-1]
+        off = offsets.repeat_interleave(W // 4)
+        est = d + off
+        out = type("O", (), {"depth": est, "depths": [est]})()
+        return torch.tensor(0.0), out
+
+    tr._forward_loss = fake_forward
+    val = tr.validate()
+    assert val["pixels"] == sum(int((g > 0).sum()) for g in gts)
+    assert val["mae"] == pytest.approx(float(offsets.mean()), rel=1e-6)
+    assert val["within_1"] == pytest.approx(0.25)
+    assert val["within_2"] == pytest.approx(0.5)
+    assert val["within_4"] == pytest.approx(0.75)
+
+
+def test_dataloader_workers_do_not_change_the_result(tmp_path):
+    cfg = tiny_cfg(epochs=1, max_steps_per_epoch=2, augment=True, val_scenes=0)
+    train(cfg, tmp_path / "w0", progress=False, quiet=True)
+    train(cfg.replace(num_workers=1), tmp_path / "w1", progress=False, quiet=True)
+    a = load_checkpoint(tmp_path / "w0" / "last.pt")["state_dict"]
+    b = load_checkpoint(tmp_path / "w1" / "last.pt")["state_dict"]
+    assert differing(a, b) == []
