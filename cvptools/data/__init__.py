@@ -22,7 +22,10 @@ _EXPORTS = {
     "build_sample": "scene",
     # synthetic
     "make_scene": "synthetic", "write_scene": "synthetic", "make_dataset": "synthetic",
-    "SyntheticScene": "synthetic",
+    "SyntheticScene": "synthetic", "DEMO_SEED": "synthetic", "TRAIN_SEEDS": "synthetic",
+    "VAL_SEEDS": "synthetic", "TEST_SEEDS": "synthetic",
+    # ply
+    "write_ply_points": "ply", "read_ply_points": "ply",
 }
 
 __all__ = sorted(_EXPORTS)

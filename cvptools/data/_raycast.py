@@ -196,9 +196,19 @@ class Plane:
             self._box = (lo, hi)
             self.step = float(r.min()) / 4.0
 
-    def world_bounds(self) -> None:
-        """Planes are unbounded: no screen-space culling."""
-        return None
+    def world_bounds(self) -> torch.Tensor | None:
+        """``(8, 3)`` world corners of the bounded part (extent, radius, relief heights), or
+        None for an unbounded plane (no screen-space culling)."""
+        s0, s1, t0, t1 = self.extent
+        if math.isfinite(self.radius):
+            s0, s1 = max(s0, -self.radius), min(s1, self.radius)
+            t0, t1 = max(t0, -self.radius), min(t1, self.radius)
+        if not all(map(math.isfinite, (s0, s1, t0, t1))):
+            return None
+        h0, h1 = (float(self._box[0][2]), float(self._box[1][2])) if self._box else (0.0, 0.0)
+        c = torch.tensor([[s, t, h] for s in (s0, s1) for t in (t0, t1) for h in (h0, h1)],
+                         dtype=self.origin.dtype)
+        return self.origin + c @ self.axes
 
     def height(self, s: torch.Tensor, t: torch.Tensor, grad: bool = False):
         """Relief ``h(s, t)`` (and ``dh/ds, dh/dt`` when ``grad``) for ``(N,)`` inputs."""
@@ -352,6 +362,8 @@ class Box:
         return self.center + (signs * self.half) @ self.axes
 
     def intersect(self, C: torch.Tensor, d: torch.Tensor, t_max=None):
+        """Slab method: entry ``t`` ``(N,)`` (inf on a miss or from inside) and the entry
+        face's local axis ``(N,)``; ``C`` ``(3,)`` or ``(N, 3)``, ``d`` ``(N, 3)``."""
         A = self.axes.to(d)
         Cl = (C - self.center.to(d)) @ A.T
         dl = d @ A.T
@@ -365,6 +377,8 @@ class Box:
         return torch.where(hit, t_near, torch.inf), axis
 
     def surface(self, p: torch.Tensor, axis: torch.Tensor):
+        """Outward normals ``(N, 3)`` and in-face texture coordinates ``(N, 2)`` (mm) of hit
+        points ``p`` on the faces across local ``axis`` ``(N,)``."""
         A = self.axes.to(p)
         q = (p - self.center.to(p)) @ A.T
         sign = torch.sign(q.gather(1, axis[:, None]))[:, 0]
@@ -390,11 +404,13 @@ class Sphere:
     uv_offset: tuple[float, float] = (0.0, 0.0)
 
     def world_bounds(self) -> torch.Tensor:
+        """``(8, 3)`` corners of the bounding cube."""
         signs = torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)],
                              dtype=self.center.dtype)
         return self.center + signs * self.radius
 
     def intersect(self, C: torch.Tensor, d: torch.Tensor, t_max=None):
+        """Nearer root ``t`` ``(N,)`` (inf on a miss); ``C`` ``(3,)`` or ``(N, 3)``."""
         oc = C - self.center.to(d)
         a = (d * d).sum(1)
         b = (d * oc).sum(1)
@@ -407,6 +423,7 @@ class Sphere:
         return torch.where(hit, t, torch.inf), None
 
     def surface(self, p: torch.Tensor):
+        """Outward normals ``(N, 3)`` (texture coordinates are tri-planar: None)."""
         n = (p - self.center.to(p)) / self.radius
         return F.normalize(n, dim=1), None
 
@@ -491,6 +508,10 @@ def _view_rays(K, E, vid, uv, dtype):
     C = -(R.transpose(1, 2) @ E[:, :3, 3:])[..., 0]
     uv = uv.double()
     pix = torch.cat([uv, torch.ones_like(uv[:, :1])], 1)
+    if K.shape[0] == 1:  # one view: plain matrix products
+        d_cam = pix @ torch.linalg.inv(K[0]).T
+        d_cam = d_cam / d_cam[:, 2:]
+        return C[vid].to(dtype), (d_cam @ R[0]).to(dtype)
     d_cam = torch.einsum("nij,nj->ni", torch.linalg.inv(K)[vid], pix)
     d_cam = d_cam / d_cam[:, 2:]
     d = torch.einsum("nij,ni->nj", R[vid], d_cam)  # R^T d_cam

@@ -144,6 +144,11 @@ class SyntheticScene:
         """``W`` (px)."""
         return self.images.shape[-1]
 
+    def __repr__(self) -> str:
+        return (f"SyntheticScene(seed={self.seed}, rig_seed={self.rig_seed}, "
+                f"views={self.num_views}, size={self.width}x{self.height}, "
+                f"points={self.points.shape[0]}, device={self.images.device})")
+
     def cameras(self, dtype: torch.dtype = torch.float32) -> Camera:
         """All views as one :class:`~cvptools.geometry.camera.Camera` of batch shape ``(V,)``."""
         return Camera(self.intrinsics.to(dtype), self.extrinsics.to(dtype), self.height,
@@ -272,7 +277,8 @@ def _build_world(seed: int, device=None, textures: bool = True) -> _World:
 
     # Stage: a ground disc z = 0 with a relief (a height field) and a backdrop of three
     # vertical panels (the back of an octagon around the cluster, facing it, some with reliefs);
-    # above the panels is sky (no depth). The backdrop keeps every depth below ~950 mm.
+    # above the panels is sky (no depth). The backdrop keeps every depth below ~950 mm. The
+    # panels stop 5 mm below the ground, which is flat there (the relief stays inside r 230).
     apothem = rng.uniform(230.0, 270.0)
     top = rng.uniform(260.0, 420.0)
     half_w = apothem * math.tan(math.pi / 8)
@@ -294,7 +300,7 @@ def _build_world(seed: int, device=None, textures: bool = True) -> _World:
                           radius, rng.uniform(8, 25, k)], 1) if k else np.zeros((0, 4))
         prims.append(Plane(_t64([apothem * c, apothem * s, 0]), _t64([-s, c, 0]),
                            _t64([0, 0, 1]), _t64([-c, -s, 0]), _t64(bumps),
-                           (-half_w * 1.002, half_w * 1.002, -math.inf, top),
+                           (-half_w * 1.002, half_w * 1.002, -5.0, top),
                            texture=len(kinds), uv_offset=tuple(rng.uniform(0, 1, 2))))
         kinds.append("photo" if rng.uniform() < 0.6 else "marble")
 
@@ -332,11 +338,11 @@ def _build_world(seed: int, device=None, textures: bool = True) -> _World:
             prims.append(Box(_t64(center), _t64(axes), _t64(half), tex, off))
             corners_all.append(corners + center)
             if rng.uniform() < 0.35:  # a smaller box on top
-                top = center[2] + corners[:, 2].max() - corners[:, 2].mean()
+                top_z = center[2] + corners[:, 2].max()  # highest corner of the base box
                 h2 = np.array([half[0] * rng.uniform(0.4, 0.8), half[1] * rng.uniform(0.4, 0.8),
                                rng.uniform(8, 25)])
                 ax2 = _rot_z(rng.uniform(0, math.pi)).T @ axes
-                c2 = np.array([x, y, top + h2[2] - 2.0])
+                c2 = np.array([x, y, top_z + h2[2] - 2.0])
                 prims.append(Box(_t64(c2), _t64(ax2), _t64(h2), len(kinds), off))
                 kinds.append(str(rng.choice(["photo", "noise", "marble"])))
                 corners_all.append((signs * h2) @ ax2 + c2)
@@ -684,9 +690,8 @@ def make_scene(
     world = _build_world(seed, dev)
     K, E = _build_rig(rig_seed, num_views, width, height)
     lights = _lights(seed, num_views, light_variation)
-    sv, Wv, Hv = _vis_size(width, height)
+    _, Wv, Hv = _vis_size(width, height)
     K_vis = scale_intrinsics(K, (Wv / width, Hv / height))
-    del sv
 
     images = torch.empty(num_views, 3, height, width, dtype=torch.float32, device=dev)
     depths = torch.empty(num_views, height, width, dtype=torch.float32, device=dev)

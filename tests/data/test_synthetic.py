@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -299,15 +300,17 @@ def _warp(scene: SyntheticScene, ref: int, src: int):
 
 
 def test_photo_consistency_with_one_light(lit_scene):
-    """With one light for all views, the source warped through GT depth reproduces the
-    reference on co-visible Lambertian pixels: median |error| < 0.02, 90th pct < 0.06."""
+    """With one light for all views, every source warped through GT depth reproduces the
+    reference on co-visible Lambertian pixels: median |error| < 0.01, 90th pct < 0.04."""
     s = lit_scene
+    for src, _ in s.pairs[0]:
+        warped, ok = _warp(s, 0, src)
+        assert ok.float().mean() > 0.5
+        err = (warped - s.images[0].double()).abs().mean(0)[ok]
+        assert float(err.median()) < 0.01  # measured 0.004-0.006
+        assert float(torch.quantile(err.float(), 0.9)) < 0.04  # measured 0.015-0.02
     src = s.pairs[0][0][0]
     warped, ok = _warp(s, 0, src)
-    assert ok.float().mean() > 0.5
-    err = (warped - s.images[0].double()).abs().mean(0)[ok]
-    assert float(err.median()) < 0.02
-    assert float(torch.quantile(err.float(), 0.9)) < 0.06
     # The same through the package's own warp, when it is available.
     try:
         from cvptools.geometry import warp_to_reference
@@ -470,8 +473,10 @@ def test_bad_arguments():
 
 # ------------------------------------------------------------------------------------ CLI
 def _cli(*args: str, timeout: float = 120.0):
+    # One intra-op thread, like the in-process tests (see _one_thread).
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, "-m", "cvptools", "synth", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, env=env)
 
 
 @pytest.mark.slow
@@ -508,3 +513,18 @@ def test_cli_bad_size_in_process(bad, tmp_path, capsys):
     assert main(["synth", str(tmp_path), "--size", bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--size" in err[0]
+
+
+def test_cli_dtu_layout_in_process(tmp_path, capsys):
+    from cvptools.cli import main
+
+    rc_ = main(["synth", str(tmp_path), "--layout", "dtu", "--scenes", "1", "--size", "40x32",
+                "--views", "2", "--image-scale", "1", "--lights", "1", "--split", "val",
+                "--seed", str(VAL_SEEDS[3])])
+    assert rc_ == 0
+    scan = tmp_path / "Rectified" / f"scan{VAL_SEEDS[3] + 1}_train"
+    assert read_image(scan / "rect_002_0_r5000.png").shape == (32, 40, 3)
+    assert (tmp_path / "Cameras" / "train" / "00000001_cam.txt").is_file()
+    assert main(["synth", str(tmp_path), "--layout", "dtu", "--split", "val",
+                 "--seed", "5"]) == 2
+    assert "seed range" in capsys.readouterr().err

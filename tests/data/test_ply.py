@@ -1,0 +1,86 @@
+"""PLY point clouds: round trip, hand-written ascii / big-endian files, errors."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+import torch
+
+from cvptools.data.ply import read_ply_points, write_ply_points
+
+
+def test_round_trip_binary(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(257, 3)).astype(np.float32) * 100
+    nrm = rng.normal(size=(257, 3)).astype(np.float32)
+    cols = rng.integers(0, 256, size=(257, 3)).astype(np.uint8)
+    path = tmp_path / "a.ply"
+    write_ply_points(path, torch.from_numpy(pts), cols, nrm)
+    p, c, n = read_ply_points(path)
+    np.testing.assert_array_equal(p, pts)
+    np.testing.assert_array_equal(c, cols)
+    np.testing.assert_array_equal(n, nrm)
+    # The header is the documented one: x y z, nx ny nz float, red green blue uchar.
+    head = path.read_bytes().split(b"end_header\n")[0].decode()
+    assert "format binary_little_endian 1.0" in head and "element vertex 257" in head
+    props = [ln.split()[1:] for ln in head.splitlines() if ln.startswith("property")]
+    assert props == [["float", "x"], ["float", "y"], ["float", "z"], ["float", "nx"],
+                     ["float", "ny"], ["float", "nz"], ["uchar", "red"], ["uchar", "green"],
+                     ["uchar", "blue"]]
+    # Packed records: 6 float32 + 3 uchar = 27 bytes per vertex.
+    assert len(path.read_bytes()) == len(head) + len("end_header\n") + 257 * (6 * 4 + 3)
+
+
+def test_points_only_and_float_colors(tmp_path):
+    pts = np.array([[0, 1, 2], [3, 4, 5]], dtype=np.float64)
+    write_ply_points(tmp_path / "p.ply", pts)
+    p, c, n = read_ply_points(tmp_path / "p.ply")
+    np.testing.assert_array_equal(p, pts.astype(np.float32))
+    assert c is None and n is None
+    write_ply_points(tmp_path / "c.ply", pts, colors=np.array([[0.0, 0.5, 1.0], [2.0, -1, 0.2]]))
+    _, c, _ = read_ply_points(tmp_path / "c.ply")
+    np.testing.assert_array_equal(c, [[0, 128, 255], [255, 0, 51]])
+
+
+def test_reads_hand_written_ascii_and_big_endian(tmp_path):
+    (tmp_path / "a.ply").write_text(
+        "ply\nformat ascii 1.0\ncomment hand made\nelement vertex 2\nproperty double x\n"
+        "property double y\nproperty double z\nproperty uchar red\nproperty uchar green\n"
+        "property uchar blue\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "end_header\n1.5 2 3 10 20 30\n-1 0 7.25 0 0 255\n3 0 1 1\n")
+    p, c, n = read_ply_points(tmp_path / "a.ply")
+    np.testing.assert_array_equal(p, [[1.5, 2, 3], [-1, 0, 7.25]])
+    np.testing.assert_array_equal(c, [[10, 20, 30], [0, 0, 255]])
+    assert n is None
+    header = (b"ply\nformat binary_big_endian 1.0\nelement vertex 2\nproperty float x\n"
+              b"property float y\nproperty float z\nproperty int quality\nend_header\n")
+    body = struct.pack(">fffi", 1.0, 2.0, 3.0, 7) + struct.pack(">fffi", -4.0, 5.5, 6.0, 8)
+    (tmp_path / "b.ply").write_bytes(header + body)
+    p, c, n = read_ply_points(tmp_path / "b.ply")
+    np.testing.assert_array_equal(p, [[1, 2, 3], [-4, 5.5, 6]])
+    assert c is None
+
+
+def test_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        read_ply_points(tmp_path / "missing.ply")
+    (tmp_path / "x.ply").write_bytes(b"not a ply")
+    with pytest.raises(ValueError, match="not a PLY"):
+        read_ply_points(tmp_path / "x.ply")
+    (tmp_path / "t.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\n"
+                                     b"property float x\nproperty float y\nproperty float z\n"
+                                     b"end_header\n" + b"\0" * 20)
+    with pytest.raises(ValueError, match="truncated"):
+        read_ply_points(tmp_path / "t.ply")
+    (tmp_path / "f.ply").write_bytes(b"ply\nformat ascii 1.0\nelement face 1\nend_header\n")
+    with pytest.raises(ValueError, match="first element"):
+        read_ply_points(tmp_path / "f.ply")
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        write_ply_points(tmp_path / "w.ply", np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="colors has"):
+        write_ply_points(tmp_path / "w.ply", np.zeros((3, 3)), colors=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        write_ply_points(tmp_path / "w.ply", np.full((1, 3), np.nan))
+    assert not (tmp_path / "w.ply").exists()
