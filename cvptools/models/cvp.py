@@ -30,10 +30,12 @@ from cvptools.layers.regularization import CostRegularization3D
 if TYPE_CHECKING:
     from cvptools.models.legacy import LegacyOptions
 
-__all__ = ["CVPConfig", "CVPOutput", "CVPMVSNet", "PRECISIONS"]
+__all__ = ["CVPConfig", "CVPOutput", "CVPMVSNet", "PRECISIONS", "NORM_STATS"]
 
 #: Accepted values of :attr:`CVPConfig.precision`.
 PRECISIONS = ("fp32", "bf16")
+#: Accepted values of :attr:`CVPConfig.norm_stats`.
+NORM_STATS = ("running", "volume")
 
 
 @dataclass
@@ -53,6 +55,12 @@ class CVPConfig:
         confidence_window: hypotheses summed for the confidence (4).
         precision: ``"fp32"`` or ``"bf16"`` (autocast of the convolutions; warping, variance,
             soft-argmax and geometry stay in float32).
+        norm_stats: statistics the regulariser's BatchNorm uses in eval mode: ``"running"``
+            (the stored running averages, standard and as released) or ``"volume"`` (each
+            cost volume's own statistics, per sample, running averages left untouched). The
+            one regulariser serves plane-sweep and residual levels, whose cost volumes have
+            different statistics, so a single running average fits neither well until
+            training has converged; ``"volume"`` normalises every level as in training.
         legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
             reproducing the released implementation's numerics (``True`` = all switches,
             a dict as written by :meth:`to_dict` is accepted).
@@ -66,6 +74,7 @@ class CVPConfig:
     feature_channels: tuple[int, ...] = DEFAULT_FEATURE_CHANNELS
     confidence_window: int = 4
     precision: str = "fp32"
+    norm_stats: str = "running"
     legacy: LegacyOptions | None = None
 
     def __post_init__(self) -> None:
@@ -83,6 +92,8 @@ class CVPConfig:
             raise ValueError(f"pixel_radius must be > 0, got {self.pixel_radius}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.norm_stats not in NORM_STATS:
+            raise ValueError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
         self.feature_channels = tuple(int(c) for c in self.feature_channels)
 
     def to_dict(self) -> dict:
@@ -194,8 +205,30 @@ class CVPMVSNet(nn.Module):
         return f.float().view(B, V, *f.shape[1:])
 
     def _regularize(self, cost: torch.Tensor) -> torch.Tensor:
+        if self.config.norm_stats == "volume" and not self.training:
+            return self._regularize_volume_stats(cost)
         with self._autocast(cost.device):
             logits = self.regularizer(cost)
+        return logits.float()
+
+    def _regularize_volume_stats(self, cost: torch.Tensor) -> torch.Tensor:
+        """Eval-mode regularisation with each sample's own BatchNorm statistics."""
+        norms = [m for m in self.regularizer.modules()
+                 if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        saved = [(m.momentum, m.num_batches_tracked.clone()
+                  if m.num_batches_tracked is not None else None) for m in norms]
+        self.regularizer.train()
+        try:
+            for m in norms:
+                m.momentum = 0.0  # batch statistics, running averages unchanged
+            with self._autocast(cost.device):
+                logits = torch.cat([self.regularizer(c.unsqueeze(0)) for c in cost])
+        finally:
+            self.regularizer.eval()
+            for m, (momentum, tracked) in zip(norms, saved):
+                m.momentum = momentum
+                if tracked is not None:
+                    m.num_batches_tracked.copy_(tracked)
         return logits.float()
 
     @staticmethod

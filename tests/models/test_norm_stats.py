@@ -1,0 +1,61 @@
+"""``CVPConfig.norm_stats="volume"``: eval-mode BatchNorm with each cost volume's statistics."""
+
+import copy
+import dataclasses
+
+import pytest
+import torch
+
+from cvptools.models import CVPConfig, CVPMVSNet
+
+
+@pytest.fixture()
+def net():
+    torch.manual_seed(0)
+    cfg = CVPConfig(levels=2, coarse_planes=8, residual_hypotheses=4,
+                    feature_channels=(8, 8, 16), norm_stats="volume")
+    n = CVPMVSNet(cfg)
+    for m in n.modules():  # non-trivial running statistics, so the two modes differ
+        if isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+    return n.eval()
+
+
+def test_volume_stats_match_train_mode_batchnorm_per_sample(net):
+    cost = torch.rand(2, 16, 8, 8, 10)
+    with torch.no_grad():
+        got = net._regularize(cost)
+        ref = copy.deepcopy(net.regularizer).train()
+        want = torch.cat([ref(c[None]) for c in cost])
+        running = net.regularizer(cost)  # plain eval: running statistics
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert (got - running).abs().max() > 1e-3
+
+
+def test_volume_stats_leave_module_state_untouched(net):
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.no_grad():
+        net._regularize(torch.rand(1, 16, 8, 8, 10))
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert not net.regularizer.training
+    momenta = {m.momentum for m in net.regularizer.modules()
+               if isinstance(m, torch.nn.BatchNorm3d)}
+    assert momenta == {0.1}
+
+
+def test_volume_stats_are_per_sample(net):
+    cost = torch.rand(2, 16, 8, 8, 10)
+    with torch.no_grad():
+        both = net._regularize(cost)
+        first = net._regularize(cost[:1])
+    torch.testing.assert_close(both[:1], first, rtol=1e-5, atol=1e-5)
+
+
+def test_norm_stats_validated_and_round_trips():
+    with pytest.raises(ValueError, match="norm_stats"):
+        CVPConfig(norm_stats="batch")
+    cfg = CVPConfig(norm_stats="volume")
+    assert CVPConfig.from_dict(cfg.to_dict()) == cfg
+    assert dataclasses.replace(cfg, norm_stats="running").norm_stats == "running"
