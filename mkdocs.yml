@@ -77,6 +77,7 @@ nav:
       - 1. Depth sampling vs resolution: tutorials/01_depth_sampling.md
       - 2. Residual search ranges: tutorials/02_residual_search_range.md
       - 3. CVP layers in your network: tutorials/03_layers_in_your_network.md
+      - 4. Reconstruct a scene: tutorials/04_reconstruct_a_scene.md
   - CLI reference: cli.md
   - API reference:
       - cvptools.geometry: api/geometry.md
