@@ -87,10 +87,10 @@ class TrainNet(CVPMVSNet):
 
     amp_dtype: torch.dtype | None = None
 
-    def _autocast(self, device: torch.device):
+    def _autocast(self, device: torch.device, *args, **kwargs):
         if self.amp_dtype is not None:
             return torch.autocast(device_type=device.type, dtype=self.amp_dtype)
-        return super()._autocast(device)
+        return super()._autocast(device, *args, **kwargs)
 
 
 def build_model(cfg: TrainConfig) -> TrainNet:
