@@ -32,7 +32,8 @@ def main() -> None:
     p.add_argument("--planes", type=int, default=96, help="coarse planes")
     p.add_argument("--levels", default="auto", help="pyramid levels or 'auto'")
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
-    p.add_argument("--ref-view", type=int, default=24, help="reference view id in the 49-view rig")
+    p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
+    p.add_argument("--ref-view", type=int, default=0, help="reference view id in the rig")
     p.add_argument("--json", default=None, help="write the per-scene and pooled table here")
     args = p.parse_args()
     w, h = (int(x) for x in args.size.split("x"))
@@ -52,7 +53,7 @@ def main() -> None:
     print(f"{'seed':>6} {'mae mm':>8} {'<1mm':>7} {'<2mm':>7} {'<4mm':>7} {'s/view':>7}")
     for i in range(args.scenes):
         seed = TEST_SEEDS[i]
-        scene = make_scene(seed, width=w, height=h, num_views=49, point_spacing=None)
+        scene = make_scene(seed, width=w, height=h, num_views=args.rig_views, point_spacing=None)
         ref = args.ref_view
         srcs = [s for s, _ in scene.pairs[ref]][: args.views - 1]
         ids = [ref, *srcs]

@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from cvptools._validation import check_shape
+from cvptools.layers import _fastconv as fc
 
 __all__ = ["ConvBnReLU3d", "CostRegularization3D"]
 
@@ -46,7 +47,28 @@ class CostRegularization3D(nn.Module):
 
     Shape:
         ``(B, C, M, H, W)`` -> logits ``(B, M, H, W)``; ``M``, ``H``, ``W`` must be even.
+
+    Inference (eval mode with autograd off, ``fast_inference`` True) takes a faster path that
+    computes the same function up to float rounding: BatchNorm folded into the convs, each
+    conv fused with its ReLU (oneDNN on CPU), ``channels_last_3d`` layout, the stride-1
+    transposed conv as a plain conv, and volumes above ``tile_voxels`` voxels processed in
+    spatial tiles with a halo of :attr:`HALO` px (>= the receptive-field radius of 17 px, so
+    the tiles reproduce the untiled logits). Training always runs the plain modules.
+
+    Attributes:
+        fast_inference: use the inference path when possible (class default True).
+        channels_last: run the inference path in ``channels_last_3d`` layout (True).
+        tile_voxels: most ``M * h * w`` voxels per tile in the inference path (tile window
+            including its halo); ``None`` disables tiling.
     """
+
+    #: Receptive-field radius of the network in H and W (px at the input resolution).
+    RECEPTIVE_RADIUS = 17
+    #: Halo of inference tiles: the radius rounded up to the stride-2 alignment.
+    HALO = 18
+    fast_inference: bool = True
+    channels_last: bool = True
+    tile_voxels: int | None = 2**21
 
     def __init__(self, in_channels: int = 16, base: int = 16) -> None:
         super().__init__()
@@ -73,6 +95,8 @@ class CostRegularization3D(nn.Module):
                 f"cost volume needs even hypotheses, height and width for the stride-2 stage, "
                 f"got M={M}, H={H}, W={W}"
             )
+        if self._can_run_fast():
+            return self._forward_fast(cost)
         c0 = self.conv0a(self.conv0(cost))
         c2 = self.conv2a(self.conv2(self.conv1(c0)))
         x = self.conv4a(self.conv4(self.conv3(c2)))
@@ -85,3 +109,74 @@ class CostRegularization3D(nn.Module):
         x = x.add_(c0) if inplace else x + c0
         del c0
         return self.prob0(x).squeeze(1)
+
+    # ------------------------------------------------------------------ inference path
+    def _blocks(self) -> list[tuple[str, nn.Module]]:
+        return [(n, getattr(self, n)) for n in (
+            "conv0", "conv0a", "conv1", "conv2", "conv2a", "conv3", "conv4", "conv4a", "conv5",
+            "conv6",
+        )]
+
+    def _can_run_fast(self) -> bool:
+        if not self.fast_inference or self.training or torch.is_grad_enabled():
+            return False
+        return all(
+            isinstance(b, nn.Sequential) and len(b) == 3 and fc.can_fold(b[1])
+            and isinstance(b[2], nn.ReLU)
+            for _, b in self._blocks()
+        )
+
+    def _folded(self, dtype: torch.dtype, fmt: torch.memory_format) -> dict:
+        """Per layer ``(weight, bias)`` with BatchNorm folded in, as plain convs where possible."""
+        p = {}
+        for name, (conv, bn, _) in self._blocks():
+            w = conv.weight
+            if isinstance(conv, nn.ConvTranspose3d) and conv.stride == (1, 1, 1):
+                # A stride-1 transposed conv is a conv with the flipped, transposed kernel.
+                w = w.transpose(0, 1).flip(2, 3, 4)
+                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=0)
+            elif isinstance(conv, nn.ConvTranspose3d):
+                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=1)
+            else:
+                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=0)
+            p[name] = (w.to(dtype).contiguous(memory_format=fmt), b.to(dtype))
+        p["prob0"] = (
+            self.prob0.weight.to(dtype).contiguous(memory_format=fmt),
+            None if self.prob0.bias is None else self.prob0.bias.to(dtype),
+        )
+        return p
+
+    @staticmethod
+    def _run_fast(p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
+        """Logits of ``inputs.pop()`` (taken from the list so it is freed after conv0)."""
+
+        def block(name: str, y: torch.Tensor, stride: int = 1) -> torch.Tensor:
+            return fc.conv(y, *p[name], stride=stride, act="relu")
+
+        c0 = block("conv0", inputs.pop())
+        c0 = block("conv0a", c0)
+        c2 = block("conv2a", block("conv2", block("conv1", c0, stride=2)))
+        y = block("conv4a", block("conv4", block("conv3", c2)))
+        y = block("conv5", y).add_(c2)
+        del c2
+        y = fc.conv_transpose3d(y, *p["conv6"], stride=2, padding=1, output_padding=1,
+                                act="relu").add_(c0)
+        del c0
+        return fc.conv(y, *p["prob0"])[:, 0]
+
+    def _forward_fast(self, cost: torch.Tensor) -> torch.Tensor:
+        dtype = fc.autocast_dtype(cost)
+        fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
+        p = self._folded(dtype, fmt)
+        B, _, M, H, W = cost.shape
+        tile = fc.plan_tiles(H, W, M, self.tile_voxels, self.HALO, align=2)
+        if tile is None:
+            return self._run_fast(p, [cost.to(dtype).contiguous(memory_format=fmt)]).contiguous()
+        out = torch.empty(B, M, H, W, dtype=dtype, device=cost.device)
+        for y0, y1, ys, ye in fc.windows(H, tile[0], self.HALO, 2):
+            for x0, x1, xs, xe in fc.windows(W, tile[1], self.HALO, 2):
+                window = [cost[..., y0:y1, x0:x1].to(dtype).contiguous(memory_format=fmt)]
+                logits = self._run_fast(p, window)
+                out[..., ys:ye, xs:xe] = logits[..., ys - y0:ye - y0, xs - x0:xe - x0]
+                del logits
+        return out

@@ -1,0 +1,447 @@
+"""CPU forward-pass benchmark of CVPMVSNet: wall time, peak RSS, FLOPs and conv throughput.
+
+Every case runs in a fresh subprocess (so its peak RSS is its own), with random weights in eval
+mode under ``torch.inference_mode``, coarse M = 48 and 8 residual hypotheses. In the same
+process a bare Conv2d/Conv3d stack of known FLOPs is timed right after the network, and the
+network's achieved GFLOP/s is reported as a fraction of the stack's. Timings on a shared
+machine are noisy: compare ratios measured in one run (``--compare-to`` times another source
+tree, e.g. ``git archive HEAD``, case by case in the same run).
+
+Usage (from the repository root)::
+
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/forward.py
+    .venv/bin/python benchmarks/forward.py --cases 640x480/5 --precision both --repeats 3
+    .venv/bin/python benchmarks/forward.py --cases 640x480/5 --compare-to /tmp/cvptools-head
+
+This is not a test; it prints a table and the targets it meets (see benchmarks/README.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+#: name -> (width, height, views, levels)
+CASES: dict[str, tuple[int, int, int, int]] = {
+    "160x128/3": (160, 128, 3, 2),
+    "640x480/5": (640, 480, 5, 4),
+    "1600x1184/5": (1600, 1184, 5, 5),
+    "640x480/3": (640, 480, 3, 4),
+    "640x480/10": (640, 480, 10, 4),
+}
+COARSE_PLANES = 48
+RESIDUAL = 8
+DEPTH_RANGE = (425.0, 905.0)  # DTU-like, mm
+
+#: The released implementation on these machines (DESIGN.md sec. 7): seconds, GiB.
+RELEASED = {"160x128/3": (1.65, 0.70), "640x480/5": (12.5, 1.74), "1600x1184/5": (95.0, 7.4)}
+
+
+# ----------------------------------------------------------------------------- scene
+def _look_at(torch, center, target, down):
+    z = target - center
+    z = z / z.norm()
+    x = torch.linalg.cross(down, z)
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    E = torch.eye(4, dtype=torch.float64)
+    E[:3, :3] = torch.stack([x, y, z])
+    E[:3, 3] = -E[:3, :3] @ center
+    return E
+
+
+def scene(width: int, height: int, views: int):
+    """A DTU-like ring rig (650 mm away, ~95 mm baselines, f = 1.8 W) over a textured slanted
+    plane rendered analytically. Returns float32 network inputs (batch 1)."""
+    import torch
+
+    Ks, Es = [], []
+    target = torch.zeros(3, dtype=torch.float64)
+    down = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    f = 1.8 * width
+    for i in range(views):
+        ang = 2 * math.pi * i / views + 0.4
+        r = 0.0 if i == 0 else 90.0 + 5.0 * (i % 3)
+        c = torch.tensor([r * math.cos(ang), r * math.sin(ang), -650.0], dtype=torch.float64)
+        Es.append(_look_at(torch, c, target, down))
+        Ks.append(torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]],
+                               dtype=torch.float64))
+    n = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)
+    n = n / n.norm()
+    images = torch.empty(1, views, 3, height, width)
+    rows = max(1, 2**16 // width)  # render in row blocks: little memory beside the images
+    for i, (K, E) in enumerate(zip(Ks, Es)):
+        R, t = E[:3, :3], E[:3, 3]
+        ctr = -R.T @ t
+        A = R.T @ torch.linalg.inv(K)
+        for r0 in range(0, height, rows):
+            v, u = torch.meshgrid(torch.arange(r0, min(height, r0 + rows), dtype=torch.float64),
+                                  torch.arange(width, dtype=torch.float64), indexing="ij")
+            ray = A @ torch.stack([u, v, torch.ones_like(u)], 0).reshape(3, -1)
+            s = -(n @ ctr) / (n @ ray)
+            X = ctr[:, None] + s * ray
+            x, y = X[0], X[1]
+            # Periods 4 .. 60 mm: texture at every pyramid level.
+            g = (torch.sin(1.6 * x + 0.3 * y) + torch.sin(0.45 * y - 0.7 * x + 1)
+                 + torch.sin(0.11 * x + 0.17 * y) + 0.5 * torch.sin(0.31 * (x + y)))
+            rgb = torch.stack([0.5 + 0.12 * g, 0.5 + 0.1 * torch.sin(0.9 * y + 0.2 * x),
+                               0.5 + 0.1 * g * torch.cos(0.05 * x)]).clamp(0, 1)
+            images[0, i, :, r0:r0 + v.shape[0]] = rgb.reshape(3, v.shape[0], width).float()
+    return (
+        images,
+        torch.stack(Ks).float()[None],
+        torch.stack(Es).float()[None],
+        torch.tensor([DEPTH_RANGE[0]]),
+        torch.tensor([DEPTH_RANGE[1]]),
+    )
+
+
+# ----------------------------------------------------------------------------- FLOPs
+def feature_flops(channels, h: int, w: int) -> int:
+    """FLOPs (2 per multiply-add) of the 3x3 feature convs on one ``h x w`` image."""
+    total, cin = 0, 3
+    for c in channels:
+        total += 2 * 9 * cin * c * h * w
+        cin = c
+    return total
+
+
+def regularizer_flops(m: int, h: int, w: int, c: int = 16, base: int = 16) -> int:
+    """FLOPs of CostRegularization3D on a ``(c, m, h, w)`` volume (transposed convs counted
+    per input voxel, like torch.utils.flop_counter)."""
+    b1, b2, b4 = base, 2 * base, 4 * base
+    full, half = m * h * w, (m // 2) * (h // 2) * (w // 2)
+    k = 2 * 27
+    f = k * (c * b1 + b1 * b1) * full  # conv0, conv0a
+    f += k * b1 * b2 * half  # conv1 (stride 2: output voxels)
+    f += k * (2 * b2 * b2 + b2 * b4 + 2 * b4 * b4) * half  # conv2, 2a, 3, 4, 4a
+    f += k * b4 * b2 * half  # conv5 (transposed, stride 1)
+    f += k * b2 * b1 * half  # conv6 (transposed, stride 2: input voxels)
+    f += k * b1 * 1 * full  # prob0
+    return f
+
+
+def network_flops(width, height, views, levels, channels=None) -> dict[str, int]:
+    if channels is None:
+        channels = (64, 64, 64, 32, 32, 32, 16, 16, 16)
+    feat = reg = 0
+    for level in range(levels):
+        h, w = height >> level, width >> level
+        feat += views * feature_flops(channels, h, w)
+        m = COARSE_PLANES if level == levels - 1 else RESIDUAL
+        reg += regularizer_flops(m, h, w, channels[-1])
+    return {"feature": feat, "regularizer": reg, "total": feat + reg}
+
+
+# ----------------------------------------------------------------------------- worker
+def _peak_rss_gib() -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def _apply_channels_last(net, flag):
+    if flag is None:
+        return
+    for mod in (net.feature_net, net.regularizer):
+        if hasattr(mod, "channels_last"):
+            mod.channels_last = bool(flag)
+
+
+def _calibrate(torch, net, cfg_cls, net_cls):
+    """Unit-scale random weights with BatchNorm statistics of a 160x128 render (see
+    tests/models/cvp_scenes.calibrate): realistic logits for the bf16 comparison."""
+    torch.manual_seed(0)
+    for m in net.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose3d)):
+            torch.nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
+            if m.bias is not None:
+                torch.nn.init.zeros_(m.bias)
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.reset_running_stats()
+            m.momentum = None
+    small = net_cls(cfg_cls(levels=2, coarse_planes=COARSE_PLANES),
+                    feature_net=net.feature_net, regularizer=net.regularizer)
+    small.train()
+    with torch.no_grad():
+        small(*scene(160, 128, 3))
+    net.eval()
+
+
+def _bare_stack(torch, precision: str, channels_last: bool, repeats: int) -> dict:
+    """Time plain nn.Conv2d / nn.Conv3d layers shaped like the network's big layers."""
+    nn = torch.nn
+    c2 = nn.Sequential(*[nn.Conv2d(64, 64, 3, padding=1) for _ in range(3)]).eval()
+    c3 = nn.Sequential(*[nn.Conv3d(32, 32, 3, padding=1, bias=False) for _ in range(2)]).eval()
+    x2 = torch.rand(1, 64, 240, 320)
+    x3 = torch.rand(1, 32, 8, 120, 160)
+    if channels_last:
+        c2, x2 = c2.to(memory_format=torch.channels_last), x2.contiguous(
+            memory_format=torch.channels_last)
+        c3, x3 = c3.to(memory_format=torch.channels_last_3d), x3.contiguous(
+            memory_format=torch.channels_last_3d)
+    flops = 3 * 2 * 9 * 64 * 64 * 240 * 320 + 2 * 2 * 27 * 32 * 32 * 8 * 120 * 160
+    ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16"
+           else torch.autocast("cpu", enabled=False))
+    times = []
+    with torch.inference_mode(), ctx:
+        for i in range(repeats + 1):
+            t = time.perf_counter()
+            c2(x2)
+            c3(x3)
+            if i:
+                times.append(time.perf_counter() - t)
+    t = statistics.median(times)
+    return {"stack_gflops": flops / t / 1e9, "stack_s": t, "stack_flops": flops}
+
+
+def accuracy_worker(spec: dict) -> dict:
+    """bf16 vs fp32 depth of the same calibrated weights, in units of the finest spacing."""
+    import torch
+
+    from cvptools.models import CVPConfig, CVPMVSNet
+
+    torch.set_num_threads(spec["threads"])
+    width, height, views, levels = CASES[spec["case"]]
+    cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL)
+    net = CVPMVSNet(cfg)
+    _calibrate(torch, net, CVPConfig, CVPMVSNet)
+    bf = CVPMVSNet(CVPConfig(**{**cfg.to_dict(), "precision": "bf16"})).eval()
+    bf.load_state_dict(net.state_dict())
+    inputs = scene(width, height, views)
+    outs = []
+    for model in (net, bf):
+        _apply_channels_last(model, spec["channels_last"])
+        with torch.inference_mode():
+            outs.append(model(*inputs))
+    spacing = outs[0].search_ranges[0].span / RESIDUAL
+    rel = ((outs[1].depth - outs[0].depth).abs() / spacing).flatten()
+    rel = rel[torch.randperm(rel.numel(), generator=torch.Generator().manual_seed(0))[:2**20]]
+    return {"bf16_vs_fp32_median": float(rel.median()),
+            "bf16_vs_fp32_p90": float(rel.quantile(0.9)),
+            "spacing_median": float(spacing.median())}
+
+
+def worker(spec: dict) -> dict:
+    import torch
+
+    import cvptools
+    from cvptools.models import CVPConfig, CVPMVSNet
+
+    if spec.get("mode") == "accuracy":
+        return accuracy_worker(spec)
+    torch.set_num_threads(spec["threads"])
+    width, height, views, levels = CASES[spec["case"]]
+    torch.manual_seed(0)
+    cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL,
+                    precision=spec["precision"])
+    net = CVPMVSNet(cfg).eval()
+    _apply_channels_last(net, spec["channels_last"])
+    inputs = scene(width, height, views)
+    times, cpu = [], []
+    with torch.inference_mode():
+        for i in range(spec["repeats"] + 1):  # the first run warms up
+            t, c = time.perf_counter(), time.process_time()
+            out = net(*inputs)
+            if i:
+                times.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+    rss = _peak_rss_gib()
+    res = {
+        "case": spec["case"],
+        "precision": spec["precision"],
+        "median_s": statistics.median(times),
+        "times": times,
+        "cpu_s": statistics.median(cpu),
+        "peak_rss_gib": rss,
+        "flops": network_flops(width, height, views, levels),
+        "cvptools": os.path.dirname(cvptools.__file__),
+        "threads": torch.get_num_threads(),
+    }
+    res["gflops"] = res["flops"]["total"] / res["median_s"] / 1e9
+    cl = spec["channels_last"]
+    if cl is None:
+        cl = bool(getattr(net.regularizer, "channels_last", False))
+    res.update(_bare_stack(torch, spec["precision"], cl, max(3, spec["repeats"])))
+    res["fraction_of_stack"] = res["gflops"] / res["stack_gflops"]
+    del out
+    return res
+
+
+def check_flops() -> int:
+    """Compare the analytic count with torch.utils.flop_counter on two small cases."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from cvptools.models import CVPConfig, CVPMVSNet
+
+    worst = 0.0
+    for width, height, views, levels in [(160, 128, 3, 2), (64, 48, 2, 3)]:
+        net = CVPMVSNet(CVPConfig(levels=levels, coarse_planes=COARSE_PLANES)).eval()
+        with FlopCounterMode(display=False) as counter, torch.enable_grad():
+            net(*scene(width, height, views))  # autograd on: the plain F.conv* path
+        counted = counter.get_total_flops()
+        analytic = network_flops(width, height, views, levels)["total"]
+        rel = abs(counted - analytic) / analytic
+        worst = max(worst, rel)
+        print(f"{width}x{height}/{views} {levels} levels: FlopCounterMode {counted:.4e}, "
+              f"analytic {analytic:.4e} (convs only), relative difference {rel:.1e}")
+    # The counter also sees the geometry's small matmuls: a few 1e-5 more.
+    return 0 if worst < 1e-3 else 1
+
+
+# ----------------------------------------------------------------------------- parent
+def run_case(case, precision, args, src=None, mode="time") -> dict:
+    spec = {"case": case, "precision": precision, "repeats": args.repeats,
+            "threads": args.threads, "channels_last": args.channels_last, "mode": mode}
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    if src:
+        env["PYTHONPATH"] = os.path.abspath(src) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--worker", json.dumps(spec)],
+        env=env, capture_output=True, text=True,
+    )
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-3:]
+        return {"case": case, "precision": precision, "error": " | ".join(tail)}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _fmt_row(r, base=None) -> str:
+    if "error" in r:
+        return f"| {r['case']} | {r['precision']} | failed: {r['error']} |"
+    rel = RELEASED.get(r["case"])
+    cells = [
+        r["case"], r["precision"], f"{r['median_s']:.2f}", f"{r['cpu_s']:.1f}",
+        f"{r['peak_rss_gib']:.2f}",
+        f"{r['flops']['total'] / 1e9:.0f}", f"{r['gflops']:.0f}", f"{r['stack_gflops']:.0f}",
+        f"{100 * r['fraction_of_stack']:.0f}%",
+        f"{rel[0] / r['median_s']:.1f}x / {rel[1] / r['peak_rss_gib']:.1f}x" if rel else "-",
+    ]
+    if base is not None:
+        if "error" in base:
+            cells.append("baseline failed")
+        else:
+            cells.append(f"{base['median_s'] / r['median_s']:.2f}x / "
+                         f"{base['cpu_s'] / r['cpu_s']:.2f}x / "
+                         f"{base['peak_rss_gib'] / r['peak_rss_gib']:.2f}x")
+    if "bf16_vs_fp32_median" in r:
+        cells.append(f"{r['bf16_vs_fp32_median']:.3f}")
+    return "| " + " | ".join(cells) + " |"
+
+
+def targets(results: list[dict]) -> list[tuple[str, str, bool | None]]:
+    """(target, measured, met) for the targets the run has data for."""
+    get = {(r["case"], r["precision"]): r for r in results if "error" not in r}
+    out = []
+
+    def add(name, key, fn, text):
+        r = get.get(key)
+        out.append((name, text(r) if r else "not run", fn(r) if r else None))
+
+    add("fp32 640x480/5: <= 5.5 s", ("640x480/5", "fp32"), lambda r: r["median_s"] <= 5.5,
+        lambda r: f"{r['median_s']:.2f} s")
+    add("fp32 640x480/5: peak RSS <= 0.9 GiB", ("640x480/5", "fp32"),
+        lambda r: r["peak_rss_gib"] <= 0.9, lambda r: f"{r['peak_rss_gib']:.2f} GiB")
+    add("fp32 1600x1184/5: <= 40 s", ("1600x1184/5", "fp32"), lambda r: r["median_s"] <= 40,
+        lambda r: f"{r['median_s']:.1f} s")
+    add("fp32 1600x1184/5: peak RSS <= 3.5 GiB", ("1600x1184/5", "fp32"),
+        lambda r: r["peak_rss_gib"] <= 3.5, lambda r: f"{r['peak_rss_gib']:.2f} GiB")
+    add("bf16 640x480/5: <= 3 s", ("640x480/5", "bf16"), lambda r: r["median_s"] <= 3.0,
+        lambda r: f"{r['median_s']:.2f} s")
+    add("bf16 640x480/5: median abs(bf16 - fp32) < 0.1 finest spacing", ("640x480/5", "bf16"),
+        lambda r: r.get("bf16_vs_fp32_median", 1e9) < 0.1,
+        lambda r: f"{r.get('bf16_vs_fp32_median', float('nan')):.3f}")
+    for prec in ("fp32", "bf16"):
+        a, b = get.get(("640x480/3", prec)), get.get(("640x480/10", prec))
+        if a and b:
+            ratio = b["peak_rss_gib"] / a["peak_rss_gib"]
+            out.append((f"{prec} peak RSS 10 views <= 1.15x 3 views", f"{ratio:.2f}x",
+                        ratio <= 1.15))
+    for (case, prec), r in sorted(get.items()):
+        out.append((f"{prec} {case}: >= 75% of the bare conv stack",
+                    f"{100 * r['fraction_of_stack']:.0f}%", r["fraction_of_stack"] >= 0.75))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cases", default=",".join(CASES),
+                   help=f"comma-separated cases WIDTHxHEIGHT/VIEWS from {list(CASES)}")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed runs per case after one warm-up run (median reported; >= 1)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "both"), default="fp32",
+                   help="network precision (bf16 = CVPConfig.precision='bf16'); both = each")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help="force channels-last convolutions on/off (default: the library's)")
+    p.add_argument("--threads", type=int, default=2, help="torch / OpenMP threads (cores)")
+    p.add_argument("--compare-to", metavar="DIR", default=None,
+                   help="another source tree holding cvptools/ (e.g. an export of git HEAD): "
+                        "each case also runs with it, and speed / memory ratios are printed")
+    p.add_argument("--no-accuracy", action="store_true",
+                   help="skip the bf16-vs-fp32 depth comparison (a separate process with "
+                        "calibrated random weights: one fp32 and one bf16 forward)")
+    p.add_argument("--json", metavar="FILE", default=None, help="also write results as JSON")
+    p.add_argument("--check-flops", action="store_true",
+                   help="only compare the analytic FLOP count with torch.utils.flop_counter")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.check_flops:
+        return check_flops()
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        p.error(f"unknown cases {unknown}; choose from {list(CASES)}")
+    if args.repeats < 1:
+        p.error("--repeats must be >= 1")
+    precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]
+    header = ("| case | precision | time s | CPU s | peak RSS GiB | GFLOP | GFLOP/s "
+              "| stack GFLOP/s | of stack | vs released (time / RSS) |")
+    if args.compare_to:
+        header += " vs --compare-to (time / CPU / RSS) |"
+    if "bf16" in precisions and not args.no_accuracy:
+        header += " bf16-fp32 / spacing |"
+    print(f"# CVPMVSNet forward, {args.threads} threads, M={COARSE_PLANES}/{RESIDUAL}, "
+          f"repeats {args.repeats}, channels-last {args.channels_last}")
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    results, bases = [], []
+    for case in cases:
+        for prec in precisions:
+            base = run_case(case, prec, args, args.compare_to) if args.compare_to else None
+            r = run_case(case, prec, args)
+            if prec == "bf16" and not args.no_accuracy and "error" not in r:
+                acc = run_case(case, prec, args, mode="accuracy")
+                r.update({k: v for k, v in acc.items() if k.startswith(("bf16", "spacing"))})
+            results.append(r)
+            bases.append(base)
+            print(_fmt_row(r, base), flush=True)
+    print()
+    print("| target | measured | met |")
+    print("|---|---|---|")
+    for name, measured, met in targets(results):
+        print(f"| {name} | {measured} | {'-' if met is None else ('yes' if met else 'no')} |")
+    if args.json:
+        from cvptools._atomic import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps({"results": results, "baseline": bases}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""Inference-only helpers of the layers: fused oneDNN convolutions, BatchNorm folding, tiling.
+
+Nothing here is used when autograd is recording: training runs the plain modules. The
+inference paths compute the same function (equal up to float rounding):
+
+- a convolution followed by its activation runs as one oneDNN primitive
+  (``torch.ops.mkldnn._convolution_pointwise``, the op PyTorch's own CPU compiler emits) on
+  CPU, because ``F.conv3d`` sends batch-1 volumes with ``C * D * H <= 20480`` to a slow
+  reference kernel (~10x slower); elsewhere (or if the op is missing) it falls back to
+  ``F.conv2d`` / ``F.conv3d``;
+- eval-mode BatchNorm is a per-channel affine map, folded into the preceding conv;
+- spatial tiling with a halo at least the receptive-field radius gives exactly the untiled
+  result (convolutions are local; tiles touching the image border see the same zero padding).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__: list[str] = []
+
+_POINTWISE_BROKEN = False  # set when the fused op is missing or failed once
+
+
+def _use_onednn(x: torch.Tensor) -> bool:
+    return (
+        not _POINTWISE_BROKEN
+        and x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
+        and torch.backends.mkldnn.is_available()
+        and torch.backends.mkldnn.enabled
+        and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    )
+
+
+def _attr(act: str | None, slope: float) -> tuple[str, list]:
+    if act is None:
+        return "none", []
+    return act, ([slope] if act == "leaky_relu" else [])
+
+
+def _activate(y: torch.Tensor, act: str | None, slope: float) -> torch.Tensor:
+    if act == "relu":
+        return y.relu_()
+    if act == "leaky_relu":
+        return F.leaky_relu_(y, slope)
+    return y
+
+
+def conv(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    stride: int = 1,
+    padding: int = 1,
+    act: str | None = None,
+    slope: float = 0.0,
+) -> torch.Tensor:
+    """``act(conv(x, weight, bias))`` for 2D or 3D weights (``act``: None, relu, leaky_relu)."""
+    global _POINTWISE_BROKEN
+    nd = weight.dim() - 2
+    if _use_onednn(x):
+        a, scalars = _attr(act, slope)
+        try:
+            return torch.ops.mkldnn._convolution_pointwise(
+                x, weight, bias, [padding] * nd, [stride] * nd, [1] * nd, 1, a, scalars, ""
+            )
+        except (RuntimeError, NotImplementedError):
+            _POINTWISE_BROKEN = True
+    y = (F.conv2d if nd == 2 else F.conv3d)(x, weight, bias, stride, padding)
+    return _activate(y, act, slope)
+
+
+def conv_transpose3d(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    stride: int,
+    padding: int,
+    output_padding: int,
+    act: str | None = None,
+) -> torch.Tensor:
+    """``act(conv_transpose3d(x, ...))``; ``weight`` is ``(Cin, Cout, k, k, k)``."""
+    global _POINTWISE_BROKEN
+    if _use_onednn(x) and hasattr(torch.ops.mkldnn, "_convolution_transpose_pointwise"):
+        a, scalars = _attr(act, 0.0)
+        try:
+            return torch.ops.mkldnn._convolution_transpose_pointwise(
+                x, weight, bias, [padding] * 3, [output_padding] * 3, [stride] * 3, [1] * 3, 1,
+                a, scalars, "",
+            )
+        except (RuntimeError, NotImplementedError):
+            _POINTWISE_BROKEN = True
+    y = F.conv_transpose3d(x, weight, bias, stride, padding, output_padding)
+    return _activate(y, act, 0.0)
+
+
+def fold_batchnorm(
+    weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.modules.batchnorm._BatchNorm,
+    out_dim: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Conv weight and bias with an eval-mode BatchNorm after it folded in.
+
+    ``bn(conv(x)) = conv'(x)`` with ``w' = w s``, ``b' = (b - mean) s + beta``,
+    ``s = gamma / sqrt(var + eps)``, ``out_dim`` the weight's output-channel dimension.
+    """
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shape = [1] * weight.dim()
+    shape[out_dim] = -1
+    b = torch.zeros_like(bn.running_mean) if bias is None else bias
+    shift = (b - bn.running_mean) * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    return weight * scale.view(shape), shift
+
+
+def can_fold(bn: nn.Module) -> bool:
+    """Whether ``bn`` is an eval-mode BatchNorm with running statistics."""
+    return (
+        isinstance(bn, nn.modules.batchnorm._BatchNorm)
+        and not bn.training
+        and bn.running_mean is not None
+        and bn.running_var is not None
+    )
+
+
+def autocast_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype convolutions would run in under the active autocast (else ``x.dtype``)."""
+    dev = x.device.type
+    try:
+        if torch.is_autocast_enabled(dev):
+            return torch.get_autocast_dtype(dev)
+    except (TypeError, RuntimeError):  # older torch: no device argument
+        pass
+    return x.dtype
+
+
+def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int, int, int]]:
+    """Tiles of ``range(n)``: ``(lo, hi, start, end)`` = input window and its exact core.
+
+    Cores ``[start, end)`` of size ``core`` partition ``0 .. n``; the window extends each by
+    ``halo`` (clipped to the image) with ``lo`` and ``hi`` multiples of ``align`` (stride-2
+    stages need even offsets to sample the same grid as the whole image).
+    """
+    out = []
+    for start in range(0, n, core):
+        end = min(start + core, n)
+        lo = max(0, (start - halo) // align * align)
+        hi = min(n, -(-(end + halo) // align) * align)
+        out.append((lo, hi, start, end))
+    return out
+
+
+def plan_tiles(
+    height: int, width: int, depth: int, budget: int | None, halo: int, align: int = 1
+) -> tuple[int, int] | None:
+    """Core tile size ``(h, w)`` so each window holds ``<= budget`` voxels (``depth`` deep).
+
+    Among row counts ``ny`` (each with the fewest columns that fit), picks the plan that
+    processes the fewest voxels (cores plus halos). ``None`` when the whole input fits the
+    budget (no tiling) or tiling is disabled (``budget`` None).
+    """
+    if budget is None or depth * height * width <= budget:
+        return None
+
+    def up(v: int) -> int:
+        return -(-v // align) * align
+
+    best, best_cost = None, math.inf
+    for ny in range(1, height // align + 1):
+        ch = up(-(-height // ny))
+        wy = min(height, ch + 2 * halo + 2 * align)
+        cw_max = (budget // (depth * wy) - 2 * halo - 2 * align) // align * align
+        if cw_max >= width:
+            cw = width
+        elif cw_max >= align:
+            cw = up(-(-width // -(-width // cw_max)))
+        else:
+            continue
+        ys, xs = windows(height, ch, halo, align), windows(width, cw, halo, align)
+        cost = sum(hi - lo for lo, hi, _, _ in ys) * sum(hi - lo for lo, hi, _, _ in xs)
+        if cost < best_cost:
+            best, best_cost = (ch, cw), cost
+        if ch <= align:
+            break
+    if best is None:  # the budget is below any window: halo-sized cores (memory first)
+        best = (min(height, up(max(halo, 1))), min(width, up(max(halo, 1))))
+    return best

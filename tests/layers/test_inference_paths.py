@@ -1,0 +1,201 @@
+"""The inference-only paths (fused oneDNN convs, folded BatchNorm, tiling, sliced warping)
+compute what the plain layers compute."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from naive_reference import make_rig
+
+import cvptools.layers.cost_volume as cost_volume_module
+from cvptools.geometry.camera import Camera
+from cvptools.geometry.warping import warp_to_reference
+from cvptools.layers import CostRegularization3D, FeatureNet, variance_cost_volume
+from cvptools.layers import _fastconv as fc
+from cvptools.layers._fastconv import plan_tiles, windows
+
+
+def _regularizer(seed=0, dtype=torch.float32):
+    torch.manual_seed(seed)
+    net = CostRegularization3D().to(dtype).eval()
+    g = torch.Generator().manual_seed(seed)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm3d):
+            n = m.num_features
+            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
+            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
+            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
+    return net
+
+
+def _plain(net, x):
+    net.fast_inference = False
+    try:
+        with torch.no_grad():
+            return net(x)
+    finally:
+        net.fast_inference = True
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_regularizer_fast_path_matches_plain(channels_last):
+    net = _regularizer()
+    net.channels_last = channels_last
+    x = torch.randn(2, 16, 6, 20, 24)
+    want = _plain(net, x)
+    with torch.no_grad():
+        assert net._can_run_fast()
+        got = net(x)
+    assert got.shape == want.shape == (2, 6, 20, 24)
+    scale = float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * scale)
+
+
+def test_regularizer_fast_path_is_as_accurate_as_plain():
+    """Against a float64 truth, the fused path's float32 error matches the plain path's."""
+    net = _regularizer(4)
+    x = torch.randn(1, 16, 8, 24, 28)
+    truth = _plain(_regularizer(4, torch.float64), x.double())
+    plain = _plain(net, x).double()
+    with torch.no_grad():
+        fast = net(x).double()
+    scale = float(truth.abs().max())
+    err_plain = float((plain - truth).abs().max()) / scale
+    err_fast = float((fast - truth).abs().max()) / scale
+    assert err_fast < max(2 * err_plain, 1e-6), (err_fast, err_plain)
+
+
+def test_regularizer_tiles_reproduce_the_untiled_volume(monkeypatch):
+    net = _regularizer(1)
+    x = torch.randn(1, 16, 4, 52, 70)
+    with torch.no_grad():
+        whole = net(x)
+        # 3 x 3 tiles of 20 x 24 px cores (plus 18 px halos), borders and interior.
+        net.tile_voxels = 1
+        monkeypatch.setattr(fc, "plan_tiles", lambda *args, **kw: (20, 24))
+        tiled = net(x)
+    scale = float(whole.abs().max())
+    torch.testing.assert_close(tiled, whole, rtol=0, atol=1e-5 * scale)
+
+
+def test_tile_planner():
+    # 640x480, 8 hypotheses, 2^21 voxels: two halves with 18 px halos.
+    assert plan_tiles(480, 640, 8, 2**21, 18, 2) == (480, 320)
+    assert plan_tiles(240, 320, 8, 2**21, 18, 2) is None
+    assert plan_tiles(240, 320, 8, None, 18, 2) is None
+    ch, cw = plan_tiles(1184, 1600, 8, 2**21, 18, 2)
+    for lo, hi, s, e in windows(1184, ch, 18, 2):
+        assert lo % 2 == 0 and hi % 2 == 0 and lo <= max(0, s - 18) and hi >= min(1184, e + 18)
+    wins = [(y1 - y0) * (x1 - x0) for y0, y1, _, _ in windows(1184, ch, 18, 2)
+            for x0, x1, _, _ in windows(1600, cw, 18, 2)]
+    assert max(wins) * 8 <= 2**21
+
+
+@pytest.mark.parametrize("pos", [(24, 24), (25, 23)])
+def test_receptive_field_radius_bounds_the_halo(pos):
+    """Input pixels that influence one output pixel lie within RECEPTIVE_RADIUS of it."""
+    net = _regularizer(2, torch.float64)
+    net.fast_inference = False
+    x = torch.randn(1, 16, 4, 50, 50, dtype=torch.float64, requires_grad=True)
+    net(x)[0, :, pos[0], pos[1]].sum().backward()
+    hit = x.grad.abs().sum((0, 1, 2)) > 0
+    ys, xs = torch.nonzero(hit, as_tuple=True)
+    radius = int(max((ys - pos[0]).abs().max(), (xs - pos[1]).abs().max()))
+    assert radius <= CostRegularization3D.RECEPTIVE_RADIUS
+    assert radius >= CostRegularization3D.RECEPTIVE_RADIUS - 1  # the bound is tight
+    assert CostRegularization3D.HALO >= CostRegularization3D.RECEPTIVE_RADIUS
+    assert CostRegularization3D.HALO % 2 == 0
+
+
+def test_regularizer_bf16_fast_path_close_to_plain_bf16():
+    net = _regularizer(3)
+    x = torch.randn(1, 16, 4, 16, 20)
+    fp32 = _plain(net, x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        plain = _plain(net, x)
+        with torch.no_grad():
+            fast = net(x)
+    assert fast.dtype == plain.dtype == torch.bfloat16
+    scale = float(fp32.abs().max())
+    # bf16 keeps 8 bits: both within a few 1e-3 of fp32, and of each other.
+    assert float((fast.float() - fp32).abs().max()) < 2e-2 * scale
+    assert float((plain.float() - fp32).abs().max()) < 2e-2 * scale
+
+
+def test_plain_path_whenever_autograd_or_training_is_on():
+    net = _regularizer()
+    assert net._can_run_fast() is False  # grad mode is on here
+    with torch.no_grad():
+        assert net._can_run_fast()
+        net.train()
+        assert not net._can_run_fast()
+    fnet = FeatureNet().eval()
+    with torch.no_grad():
+        assert fnet._can_run_fast()
+    assert not fnet._can_run_fast()
+
+
+def test_feature_net_fast_tiled_and_chunked_paths_match_plain():
+    torch.manual_seed(0)
+    net = FeatureNet().eval()
+    x = torch.rand(3, 3, 40, 52)
+    net.fast_inference = False
+    with torch.no_grad():
+        want = net(x)
+    net.fast_inference = True
+    scale = float(want.abs().max())
+    with torch.no_grad():
+        for tile in (None, 3 * 40 * 52, 2 * 40 * 52, 40 * 52 // 2, 600):
+            net.tile_pixels = tile
+            got = net(x)
+            assert got.is_contiguous() and got.dtype == torch.float32
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * scale)
+    assert windows(40, 12, 9) == [(0, 21, 0, 12), (3, 33, 12, 24), (15, 40, 24, 36),
+                                  (27, 40, 36, 40)]
+
+
+def _cost_setup():
+    cams = make_rig(6, 4, [(6, 8)] + [(7, 9)] * 3, batch=2)
+    ref, srcs = cams[0], Camera.stack(cams[1:], dim=1)
+    g = torch.Generator().manual_seed(1)
+    ref_f = torch.rand(2, 3, 6, 8, generator=g, dtype=torch.float64)
+    src_f = torch.rand(2, 3, 3, 7, 9, generator=g, dtype=torch.float64)
+    hyp = 8 + 4 * torch.rand(2, 5, 6, 8, generator=g, dtype=torch.float64)
+    return ref, srcs, ref_f, src_f, hyp
+
+
+def test_sliced_lazy_cost_volume_is_bit_identical(monkeypatch):
+    ref, srcs, ref_f, src_f, hyp = _cost_setup()
+    whole = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)  # autograd on: no slicing
+    monkeypatch.setattr(cost_volume_module, "WARP_CHUNK_SAMPLES", 2 * 6 * 8 * 2)
+    with torch.no_grad():
+        sliced = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+        lazy = variance_cost_volume(ref_f, (src_f[:, i] for i in range(3)), ref, srcs, hyp)
+        planes = variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs, hyp[:, :, 0, 0])
+    assert torch.equal(sliced, whole) and torch.equal(lazy, whole)
+    torch.testing.assert_close(
+        planes, variance_cost_volume(ref_f, src_f, ref, srcs, hyp[:, :, 0, 0]), rtol=0, atol=0
+    )
+
+
+def test_inference_warp_is_bit_identical_to_warp_to_reference():
+    ref, srcs, _, src_f, hyp = _cost_setup()
+    for h in (hyp, hyp[:, :, 0, 0]):
+        want, want_valid = warp_to_reference(src_f[:, 1], ref, srcs.view(1), h)
+        with torch.no_grad():
+            got, valid = cost_volume_module._warp_no_grad(src_f[:, 1], ref, srcs.view(1), h)
+        assert 0 < float(valid.double().mean()) < 1
+        assert torch.equal(valid, want_valid) and torch.equal(got, want)
+
+
+def test_lazy_sources_are_checked():
+    ref, srcs, ref_f, src_f, hyp = _cost_setup()
+    with pytest.raises(ValueError, match="holds 2 views"):
+        variance_cost_volume(ref_f, [src_f[:, 0], src_f[:, 1]], ref, srcs, hyp)
+    with pytest.raises(ValueError, match="more than"):
+        variance_cost_volume(ref_f, list(src_f.unbind(1)) * 2, ref, srcs, hyp)
+    with pytest.raises(ValueError, match=r"src_features\[1\]"):
+        variance_cost_volume(ref_f, [src_f[:, 0], src_f[:, 1, :2], src_f[:, 2]], ref, srcs, hyp)
+    with pytest.raises(ValueError, match="srcs"):
+        variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs.view(0), hyp)

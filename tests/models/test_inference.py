@@ -1,0 +1,78 @@
+"""Inference (autograd off) computes what the plain training-path forward computes."""
+
+from __future__ import annotations
+
+import weakref
+
+import torch
+from cvp_scenes import calibrate, plane_sample
+
+from cvptools.layers import _fastconv as fc
+from cvptools.models import CVPConfig, CVPMVSNet
+
+
+def _args(s):
+    return [s[k] for k in ("images", "intrinsics", "extrinsics", "depth_min", "depth_max")]
+
+
+def _compare(a, b):
+    """Depth within 1e-5 relative; logits and confidence (softmax of ~7-unit logits, whose
+    1e-6 rounding is amplified through the levels) within 1e-4."""
+    for x, y in zip(a.depths, b.depths):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-5 * float(y.detach().abs().max()))
+    for x, y in zip(a.logits + a.confidences, b.logits + b.confidences):
+        torch.testing.assert_close(x, y, rtol=0, atol=1e-4 * float(y.detach().abs().max()))
+
+
+def _net_and_sample(views=3):
+    s = plane_sample(views=views, height=32, width=40, batch=2)
+    s["depth_max"][1] = 15.0
+    net = calibrate(CVPMVSNet(CVPConfig(levels=2, coarse_planes=16)), _args(s))
+    return net, s
+
+
+def test_inference_matches_the_plain_forward():
+    net, s = _net_and_sample(views=4)
+    with torch.enable_grad():  # eval mode with autograd on: the plain path, all views at once
+        plain = net(*_args(s))
+    with torch.no_grad():
+        fast = net(*_args(s))
+    _compare(fast, plain)
+
+
+def test_tiled_inference_matches_untiled(monkeypatch):
+    net, s = _net_and_sample()
+    with torch.no_grad():
+        whole = net(*_args(s))
+        # Feature tiles of <= 150 px windows, regulariser tiles of 8 x 12 px cores.
+        net.feature_net.tile_pixels = 150
+        net.regularizer.tile_voxels = 1
+        monkeypatch.setattr(fc, "plan_tiles", lambda h, w, d, budget, halo, align=1: (
+            (8, 12) if align == 2 else (max(1, 150 // w), w)
+        ))
+        tiled = net(*_args(s))
+    _compare(tiled, whole)
+
+
+def test_inference_holds_one_source_view_of_features_at_a_time():
+    """Features are made one view at a time and freed after warping: memory does not grow
+    with the number of views."""
+    V = 6
+    net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, feature_channels=(4, 4))).eval()
+    s = plane_sample(views=V, height=16, width=20)
+    made, alive = [], []
+    inner = net.feature_net.forward
+
+    def spy(x):
+        assert x.shape[0] == 1, f"feature net ran on {x.shape[0]} images at once"
+        # Earlier source-view features still alive (each level's first call is its reference).
+        alive.append(sum(r() is not None for k, r in enumerate(made) if k % V))
+        f = inner(x)
+        made.append(weakref.ref(f))
+        return f
+
+    net.feature_net.forward = spy
+    with torch.no_grad():
+        net(*_args(s))
+    assert len(made) == 2 * V
+    assert alive == [0] * (2 * V)
