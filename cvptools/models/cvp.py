@@ -36,6 +36,11 @@ __all__ = [
 
 #: Accepted values of :attr:`CVPConfig.precision`.
 PRECISIONS = ("fp32", "bf16")
+def _work_dtype(t: torch.Tensor) -> torch.dtype:
+    """float64 for float64 inputs (exactness checks), float32 otherwise (incl. bf16)."""
+    return torch.float64 if t.dtype == torch.float64 else torch.float32
+
+
 #: Coarsest pyramid levels kept in float32 when ``precision="bf16"`` (see CVPConfig).
 BF16_FLOAT32_LEVELS = 2
 #: Accepted values of :attr:`CVPConfig.norm_stats`.
@@ -207,18 +212,18 @@ class CVPMVSNet(nn.Module):
         return contextlib.nullcontext()
 
     def _features(self, images: torch.Tensor, low_precision: bool = True) -> torch.Tensor:
-        """``(B, V, 3, h, w)`` -> float32 features ``(B, V, F, h, w)``."""
+        """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``."""
         B, V = images.shape[:2]
         with self._autocast(images.device, low_precision):
             f = self.feature_net(images.flatten(0, 1))
-        return f.float().view(B, V, *f.shape[1:])
+        return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(self, cost: torch.Tensor, low_precision: bool = True) -> torch.Tensor:
         if self.config.norm_stats == "volume" and not self.training:
             return self._regularize_volume_stats(cost, low_precision)
         with self._autocast(cost.device, low_precision):
             logits = self.regularizer(cost)
-        return logits.float()
+        return logits.to(_work_dtype(cost))
 
     def _regularize_volume_stats(
         self, cost: torch.Tensor, low_precision: bool = True
@@ -240,7 +245,7 @@ class CVPMVSNet(nn.Module):
                 m.momentum = momentum
                 if tracked is not None:
                     m.num_batches_tracked.copy_(tracked)
-        return logits.float()
+        return logits.to(_work_dtype(cost))
 
     @staticmethod
     def validate_inputs(
@@ -312,7 +317,7 @@ class CVPMVSNet(nn.Module):
         cfg = self.config
         geo_dtype = torch.float32 if intrinsics.dtype != torch.float64 else torch.float64
         cams = Camera(intrinsics.to(geo_dtype), extrinsics.to(geo_dtype), H, W)
-        pyramid = image_pyramid(images.float(), levels)
+        pyramid = image_pyramid(images.to(_work_dtype(images)), levels)
         out = CVPOutput(depth=None, confidence=None)  # type: ignore[arg-type]
         per_level: dict[int, tuple] = {}
         depth = None

@@ -31,7 +31,7 @@ __all__ = [
 DATASETS = ("dtu", "mvsnet", "synthetic", "planes")
 #: ``fp32``; ``bf16`` (autocast of the network's convolutions, CPU or CUDA); ``amp`` (CUDA
 #: float16 autocast of the convolutions with a gradient scaler).
-TRAIN_PRECISIONS = ("fp32", "bf16", "amp")
+TRAIN_PRECISIONS = ("fp32", "bf16", "amp", "fp64")
 #: ``auto`` = CUDA when available, else CPU.
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -261,7 +261,8 @@ _HELP = {
     "augment": "photometric augmentation per view (brightness/contrast/gamma, seeded)",
     "seed": "seed of initialisation, data order and augmentation (default 0)",
     "num_workers": "DataLoader worker processes (default 0)",
-    "precision": "fp32, bf16 (autocast convolutions) or amp (CUDA fp16 + grad scaler)",
+    "precision": "fp32, bf16 (autocast convolutions), amp (CUDA fp16 + grad scaler) or fp64 "
+                 "(float64 weights and data: slow, for exactness checks)",
     "device": "auto, cpu or cuda (default auto)",
     "sync_bn": "DDP on CUDA: use SyncBatchNorm instead of per-rank BatchNorm",
     "checkpoint_every": "also write last.pt every N optimiser steps (0 = epoch ends only)",

@@ -250,7 +250,8 @@ class Trainer:
         self.train_data = EpochDataset(self.train_set, cfg.seed, cfg.augment)
         self.val_data = None if self.val_set is None else EpochDataset(self.val_set, cfg.seed)
 
-        self.net = build_model(cfg).to(self.device)
+        self.dtype = torch.float64 if cfg.precision == "fp64" else torch.float32
+        self.net = build_model(cfg).to(self.device, self.dtype)
         self.model: torch.nn.Module = self.net
         if ctx.enabled:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -355,7 +356,8 @@ class Trainer:
     # ------------------------------------------------------------------ steps
     def _to_device(self, batch: dict) -> dict:
         nb = self.device.type == "cuda"
-        return {k: v.to(self.device, non_blocking=nb) if torch.is_tensor(v) else v
+        return {k: (v.to(self.device, self.dtype, non_blocking=nb) if v.is_floating_point()
+                    else v.to(self.device, non_blocking=nb)) if torch.is_tensor(v) else v
                 for k, v in batch.items()}
 
     def _forward_loss(self, model, b: dict) -> tuple[torch.Tensor, object]:

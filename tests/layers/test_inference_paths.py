@@ -199,3 +199,20 @@ def test_lazy_sources_are_checked():
         variance_cost_volume(ref_f, [src_f[:, 0], src_f[:, 1, :2], src_f[:, 2]], ref, srcs, hyp)
     with pytest.raises(ValueError, match="srcs"):
         variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs.view(0), hyp)
+
+
+def test_fast_paths_fall_back_without_onednn(monkeypatch):
+    net = _regularizer(5)
+    fnet = FeatureNet(channels=(8, 8)).eval()
+    x, img = torch.randn(1, 16, 4, 12, 16), torch.rand(2, 3, 12, 16)
+    want, want_f = _plain(net, x), None
+    fnet.fast_inference = False
+    with torch.no_grad():
+        want_f = fnet(img)
+    fnet.fast_inference = True
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
+    assert not fc._use_onednn(x)
+    with torch.no_grad():
+        got, got_f = net(x), fnet(img)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    torch.testing.assert_close(got_f, want_f, rtol=0, atol=1e-5 * float(want_f.abs().max()))

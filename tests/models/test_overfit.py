@@ -33,4 +33,4 @@ def test_overfits_a_slanted_plane_below_a_quarter_of_the_finest_spacing():
     # Spacing of the finest hypotheses: about 0.5 px of epipolar displacement.
     assert 0.2 < float(spacing) < 1.0
     assert float(err) < 0.25 * float(spacing), (float(err), float(spacing))
-    assert float(loss) < 0.1 * first
+    assert float(loss.detach()) < 0.1 * first

@@ -22,6 +22,9 @@ pytestmark = pytest.mark.skipif(
 )
 
 CFG = dict(batch_size=4, max_steps_per_epoch=3, train_scenes=12, val_scenes=2, epochs=1)
+# float64: Adam divides by sqrt(v), so float32 reduction-order noise on near-zero gradients
+# becomes lr-sized weight differences that depend on the CPU; in float64 they stay ~1e-12.
+EXACT = dict(CFG, precision="fp64")
 
 
 def _worker(rank: int, world: int, port: int, out: str, cfg: dict) -> None:
@@ -35,7 +38,7 @@ def _worker(rank: int, world: int, port: int, out: str, cfg: dict) -> None:
 
 
 def test_two_gloo_ranks_equal_single_process_with_accumulation(tmp_path):
-    cfg = tiny_cfg(**CFG)
+    cfg = tiny_cfg(**EXACT)
     mp.spawn(_worker, args=(2, free_port(), str(tmp_path / "ddp"), cfg.to_dict()), nprocs=2,
              join=True)
     r0 = torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True)
@@ -50,10 +53,11 @@ def test_two_gloo_ranks_equal_single_process_with_accumulation(tmp_path):
         # identical on both ranks (same averaged gradients, same Adam arithmetic)
         assert torch.equal(r0["state_dict"][n], r1["state_dict"][n]), n
         # equal to one process accumulating the same 2 micro-batches per step
-        torch.testing.assert_close(r0["state_dict"][n], ref[n], rtol=0, atol=1e-5)
+        assert r0["state_dict"][n].dtype == torch.float64
+        torch.testing.assert_close(r0["state_dict"][n], ref[n], rtol=0, atol=1e-9)
     # the parameters really moved (3 Adam steps of lr 1e-3)
     init = type(single.net)(single.net.config).state_dict()
-    assert any(not torch.allclose(init[n], ref[n]) for n in params)
+    assert any(not torch.allclose(init[n].double(), ref[n]) for n in params)
     # rank 0 wrote the checkpoint, with the DDP weights
     ck = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert ck["extra"]["world"] == 2
