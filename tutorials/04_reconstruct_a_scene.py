@@ -404,8 +404,8 @@ print(f"inference {timing['seconds_per_view']:.2f} s/view on {timing['device']},
 # cvptools reconstruct DTU_TEST_ROOT --out OUT --dtu-eval "SampleSet/MVS Data"
 # ```
 #
-# (`cvptools evaluate`'s default `--pattern` is MVSNet's file name: to re-evaluate these
-# clouds, pass `--recon-dir OUT --pattern "scan{scan}.ply"`.)
+# (`cvptools evaluate --dtu-root ... --recon-dir OUT` evaluates these clouds with the default
+# `--pattern`: it reads `scan{n}.ply`, else MVSNet's `mvsnet{n:03d}_l3.ply` as above.)
 #
 # Without `--scans` the evaluation runs the 22 standard test scans. Several GPUs share the
 # views of each scene under torchrun: `torchrun --nproc_per_node 4 -m cvptools infer ...`.

@@ -19,7 +19,10 @@ Three kinds of evaluation (combine them freely; at least one is needed):
                                 | --scene SYNTHETIC_SCENE)
                  a synthetic scene supplies points.ply and its evaluation box (scene.json).
   DTU scans      --dtu-root "SampleSet/MVS Data" --recon-dir DIR [--scans 1 4 ...]
-                 [--pattern mvsnet{scan:03d}_l3.ply]
+                 [--pattern NAME]
+                 the cloud of scan n is DIR/scan{n}.ply (what `cvptools reconstruct --out DIR`
+                 writes) or else DIR/mvsnet{n:03d}_l3.ply (the DTU / MVSNet name); --pattern
+                 sets one name, e.g. --pattern "mvsnet{scan:03d}_l3.ply".
 
 Point clouds follow DTU: the reconstruction is reduced to --spacing mm (seeded random order),
 accuracy = mean distance of the in-mask reduced points to the GT, completeness = mean distance
@@ -49,8 +52,10 @@ def register(subparsers) -> None:
     g.add_argument("--recon-dir", metavar="DIR", help="folder of the reconstructions")
     g.add_argument("--scans", type=int, nargs="+", default=None,
                    help="scan numbers (default: the 22 evaluation scans)")
-    g.add_argument("--pattern", default="mvsnet{scan:03d}_l3.ply",
-                   help="reconstruction file name per scan (default mvsnet{scan:03d}_l3.ply)")
+    g.add_argument("--pattern", default=None,
+                   help="reconstruction file name per scan, a Python format string with "
+                        "{scan} (default: scan{scan}.ply as written by `cvptools "
+                        "reconstruct`, else mvsnet{scan:03d}_l3.ply)")
     g = p.add_argument_group("metric settings")
     g.add_argument("--threshold", type=float, default=0.5,
                    help="f-score threshold tau (scene unit, mm; default 0.5)")

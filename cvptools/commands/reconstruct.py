@@ -46,15 +46,17 @@ def print_reports(reports: dict) -> None:
 
     rows = {}
     for name, r in reports.items():
-        row = {"points": r.num_points, "spv": r.inference.seconds_per_view}
+        row = {"points": r.num_points, "spv": r.seconds_per_view}
         if r.depth:
-            row.update(mae=r.depth["mae"], w1=100 * r.depth["within_1"])
+            row.update(mae=r.depth["mae"], w1=100 * r.depth.get("within_1", float("nan")),
+                       w2=100 * r.depth.get("within_2", float("nan")))
         if r.cloud:
             row.update(acc=r.cloud["accuracy"], comp=r.cloud["completeness"],
                        ov=r.cloud["overall"], f=100 * r.cloud["fscore"])
         rows[name] = row
     cols = [("points", "points", "d"), ("spv", "s/view", ".2f"), ("mae", "depth MAE", ".2f"),
-            ("w1", "<1 [%]", ".1f"), ("acc", "acc", ".3f"), ("comp", "comp", ".3f"),
+            ("w1", "<1 [%]", ".1f"), ("w2", "<2 [%]", ".1f"),
+            ("acc", "acc", ".3f"), ("comp", "comp", ".3f"),
             ("ov", "overall", ".3f"), ("f", "f-score [%]", ".1f")]
     print(format_table(rows, cols))
 

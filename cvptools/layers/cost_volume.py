@@ -124,6 +124,10 @@ def variance_cost_volume(
     i = -1  # no enumerate(): its reused result tuple would keep the last view alive
     for feat in _source_views(src_features, B, C, srcs):
         i += 1
+        if not torch.is_grad_enabled():
+            # grid_sample reads a pixel's channels from one cache line in channels_last:
+            # ~2.5x faster on CPU, same values (the output stays contiguous).
+            feat = feat.contiguous(memory_format=torch.channels_last)
         src = srcs.view(i)
         for m0 in range(0, M, step):
             m1 = min(M, m0 + step)

@@ -51,6 +51,7 @@ from cvptools.pipeline._ply import read_ply, write_ply
 
 __all__ = [
     "DEPTH_THRESHOLDS",
+    "DTU_PATTERNS",
     "BoxMask",
     "CloudMetrics",
     "ObservationMask",
@@ -70,6 +71,10 @@ __all__ = [
 
 #: Thresholds (scene units) of the depth-map "share within" metrics.
 DEPTH_THRESHOLDS = (1.0, 2.0, 4.0)
+
+#: File names (``str.format`` with ``scan``) :func:`evaluate_dtu` tries by default, in order:
+#: what ``cvptools reconstruct`` writes (``OUT/scan{n}.ply``), then the DTU / MVSNet name.
+DTU_PATTERNS = ("scan{scan}.ply", "mvsnet{scan:03d}_l3.ply")
 
 
 # ------------------------------------------------------------------------------ depth maps
@@ -518,7 +523,7 @@ def evaluate_dtu(
     recon_dir: str | os.PathLike,
     dtu_root: str | os.PathLike,
     scans: Sequence[int],
-    pattern: str = "mvsnet{scan:03d}_l3.ply",
+    pattern: str | Sequence[str] | None = None,
     threshold: float = 0.5,
     spacing: float = 0.2,
     max_dist: float = 20.0,
@@ -528,11 +533,16 @@ def evaluate_dtu(
     """DTU evaluation of several scans.
 
     Args:
-        recon_dir: folder of reconstructions named by ``pattern``.
+        recon_dir: folder of reconstructions named by ``pattern`` (e.g. the ``OUT`` of
+            ``cvptools reconstruct``).
         dtu_root: DTU's evaluation data (``SampleSet/MVS Data``): ``Points/stl/stl{scan:03d}_
             total.ply``, ``ObsMask/ObsMask{scan}_10.mat``, ``ObsMask/Plane{scan}.mat``.
         scans: scan numbers.
-        pattern: file name of scan ``scan`` in ``recon_dir`` (``str.format`` with ``scan``).
+        pattern: file name of scan ``scan`` in ``recon_dir`` (``str.format`` with ``scan``,
+            e.g. ``"mvsnet{scan:03d}_l3.ply"``), or several tried in order (per scan, the
+            first that exists is used). None: :data:`DTU_PATTERNS`, i.e. ``scan{scan}.ply``
+            (``cvptools reconstruct``'s output) and then ``mvsnet{scan:03d}_l3.ply`` (the
+            DTU / MVSNet name); pass one pattern to use only that name.
         threshold, spacing, max_dist, seed: see :func:`point_cloud_metrics`.
         error_dir: where to write error-coloured PLYs (``scan{n}_accuracy.ply``, ...).
 
@@ -540,12 +550,28 @@ def evaluate_dtu(
         ``{"scans": {n: summary}, "mean": mean of each metric over the scans}``.
 
     Raises:
-        FileNotFoundError: naming the first missing file (checked before any evaluation).
+        FileNotFoundError: naming the first missing file (checked before any evaluation; for
+            the reconstruction, every name tried).
+        ValueError: an empty or malformed ``pattern``.
     """
+    patterns = (DTU_PATTERNS if pattern is None else
+                (pattern,) if isinstance(pattern, str) else tuple(pattern))
+    if not patterns:
+        raise ValueError("pattern: give at least one file name pattern")
     recon_dir, root = Path(recon_dir), Path(dtu_root)
     jobs = []
     for n in scans:
-        files = (recon_dir / pattern.format(scan=int(n)),
+        try:
+            names = [p.format(scan=int(n)) for p in patterns]
+        except (KeyError, IndexError, ValueError) as exc:
+            raise ValueError(f"pattern {patterns}: not a str.format pattern with the single "
+                             f"field 'scan' ({type(exc).__name__}: {exc})") from None
+        recon = next((recon_dir / m for m in names if (recon_dir / m).is_file()), None)
+        if recon is None:
+            raise FileNotFoundError(
+                f"{recon_dir}: no reconstruction of DTU scan {n} (tried {', '.join(names)}; "
+                "set the file name with --pattern)")
+        files = (recon,
                  root / "Points" / "stl" / f"stl{int(n):03d}_total.ply",
                  root / "ObsMask" / f"ObsMask{int(n)}_10.mat",
                  root / "ObsMask" / f"Plane{int(n)}.mat")

@@ -10,12 +10,28 @@ evaluation read it like any other scene)::
     images/{id:08d}.png            the reference image at inference resolution
     cams/{id:08d}_cam.txt          its camera, intrinsics rescaled and cropped like the image
     pair.txt                       the scene's pair.txt
-    infer.json                     settings (size, crop, levels, model) and timings
+    infer.json                     settings (size, crop, levels, model) and timing
 
 Every file is written atomically. A view is *finished* when both PFMs exist: the depth PFM is
 written first and the confidence PFM last, after the previews, image and camera, so an
 interrupted run is resumed by running it again (finished views are skipped unless
 ``overwrite``).
+
+Timing (``infer.json`` ``"timing"``: ``seconds`` of network passes, the ``views`` they
+computed, ``seconds_per_view = seconds / views``, ``world_size``, ``device``; the figures are
+rank 0's, whose views are computed one after the other) describes the runs that computed the
+views, so a resumed run does not lose it:
+
+* nothing computed (every view already finished): the previous ``infer.json``'s timing is kept
+  unchanged; without one (e.g. written by an older version) there is no ``"timing"`` block;
+* some views computed, and the previous timing was measured on the same ``device`` with the
+  same ``world_size``: the two are merged (seconds and views added);
+* otherwise (no previous timing, another device or world size, or ``overwrite``): this run's
+  timing alone.
+
+A previous timing is only ever reused when the previous settings equal this run's (which a run
+without ``overwrite`` requires anyway). :attr:`InferenceResult.timing` and
+:attr:`InferenceResult.timing_source` report what was written.
 
 Input size: with ``size`` the images are resized (bilinear, antialiased; intrinsics with the
 half-pixel rule of :func:`~cvptools.geometry.camera.scale_intrinsics`). The network needs
@@ -51,6 +67,7 @@ from cvptools.models.cvp import PRECISIONS, CVPConfig, CVPMVSNet
 
 __all__ = [
     "CROP_MODES",
+    "TIMING_SOURCES",
     "InputPlan",
     "InferenceResult",
     "bundled_weights_path",
@@ -72,6 +89,14 @@ CROP_MODES = ("center", "top-left")
 
 #: Name of the settings/timings file written into each scene's output folder.
 INFER_JSON = "infer.json"
+
+#: Values of :attr:`InferenceResult.timing_source` (see the module docstring).
+TIMING_SOURCES = {
+    "this run": "only views computed by this run",
+    "this run and earlier runs (infer.json)": "this run merged with the previous infer.json",
+    "earlier run (infer.json)": "nothing computed: the previous infer.json's timing, kept",
+    "unknown": "nothing computed and the previous infer.json recorded no timing",
+}
 
 
 # ------------------------------------------------------------------------------ environment
@@ -376,7 +401,11 @@ class InferenceResult:
         plan: the :class:`InputPlan`.
         computed: view ids run through the network by this process.
         skipped: view ids already finished (resumed run).
-        seconds: wall time of the network passes (s).
+        seconds: wall time of the network passes of this run (s).
+        timing: the ``"timing"`` block of ``infer.json`` after this run (keys ``seconds``,
+            ``views``, ``seconds_per_view``, ``world_size``, ``device``): this run's, merged
+            with or kept from the previous run's (module docstring); None when unknown.
+        timing_source: where ``timing`` comes from, a key of :data:`TIMING_SOURCES`.
     """
 
     scene: str
@@ -385,11 +414,44 @@ class InferenceResult:
     computed: list[int] = field(default_factory=list)
     skipped: list[int] = field(default_factory=list)
     seconds: float = 0.0
+    timing: dict | None = None
+    timing_source: str = "unknown"
 
     @property
     def seconds_per_view(self) -> float:
-        """Mean wall time per computed view (s), NaN when none was computed."""
+        """Mean wall time per view computed by this run (s), NaN when none was computed
+        (:attr:`timing` then still holds the previous run's figure, when known)."""
         return self.seconds / len(self.computed) if self.computed else float("nan")
+
+
+def _previous_timing(meta: dict | None) -> dict | None:
+    """The ``"timing"`` block of a previous ``infer.json`` when it is well formed, else None."""
+    t = meta.get("timing") if isinstance(meta, dict) else None
+    if not isinstance(t, dict):
+        return None
+    try:
+        seconds, views = float(t["seconds"]), int(t["views"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not (np.isfinite(seconds) and seconds >= 0 and views > 0):
+        return None
+    return {**t, "seconds": seconds, "views": views, "seconds_per_view": seconds / views}
+
+
+def _merge_timing(previous: dict | None, seconds: float, views: int, world_size: int,
+                  device: str) -> tuple[dict | None, str]:
+    """``(timing, timing_source)`` after a run that computed ``views`` views in ``seconds``
+    (the rule of the module docstring)."""
+    if views == 0:
+        return (previous, "earlier run (infer.json)") if previous else (None, "unknown")
+    if (previous and previous.get("device") == device
+            and previous.get("world_size") == world_size):
+        seconds, views = previous["seconds"] + seconds, previous["views"] + views
+        source = "this run and earlier runs (infer.json)"
+    else:
+        source = "this run"
+    return {"seconds": seconds, "views": views, "seconds_per_view": seconds / views,
+            "world_size": world_size, "device": device}, source
 
 
 def _settings(plan: InputPlan, model: CVPMVSNet, num_views: int, weights: str | None) -> dict:
@@ -427,7 +489,8 @@ def infer_scene(
         size: optional resize target ``(height, width)`` in px.
         crop: ``"center"`` or ``"top-left"`` (see :func:`plan_input`).
         device: where the inputs go; None = the model's device.
-        overwrite: recompute finished views (and accept changed settings).
+        overwrite: recompute finished views (and accept changed settings; the previous
+            timing is then discarded).
         rank: this process's rank; it handles views ``rank::world_size``.
         world_size: number of processes.
         progress: tqdm bar over the views (rank 0 only).
@@ -435,7 +498,9 @@ def infer_scene(
         weights_name: recorded in ``infer.json`` (settings check on resume).
 
     Returns:
-        An :class:`InferenceResult`.
+        An :class:`InferenceResult`; its ``timing`` is what rank 0 writes to ``infer.json``
+        (kept from the previous run when every view was already finished, merged when some
+        were computed; module docstring).
 
     Raises:
         FileNotFoundError / ValueError: a malformed scene (missing cameras, bad depth ranges,
@@ -457,6 +522,7 @@ def infer_scene(
     out_dir = Path(out_root) / scene.name
     settings = json.loads(json.dumps(_settings(plan, model, num_views, weights_name)))
     meta_path = out_dir / INFER_JSON
+    old = None
     if meta_path.is_file() and not overwrite:
         try:
             old = json.loads(meta_path.read_text())
@@ -469,12 +535,16 @@ def infer_scene(
                     f"{out_dir}: holds results inferred with other settings ({', '.join(diff)} "
                     "differ); pass --overwrite to recompute, or choose another --out"
                 )
+    # Settings equal (checked above) or no overwrite: the previous timing may be reused.
+    previous_timing = _previous_timing(old)
     ids = scene.view_ids if view_ids is None else [scene.view(v).id for v in view_ids]
     mine = ids[rank::world_size]
     if rank == 0:
         write_pair_txt(out_dir / "pair.txt",
                        {v.id: list(zip(v.source_ids, v.scores)) for v in scene.views})
         meta = {**settings, "source": str(scene.root.resolve())}
+        if previous_timing:  # kept while this run works, so an interruption loses nothing
+            meta["timing"] = previous_timing
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
     result = InferenceResult(scene.name, out_dir, plan)
     bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0),
@@ -510,11 +580,10 @@ def infer_scene(
         write_pfm(paths["confidence"], conf)  # last: marks the view finished
         result.computed.append(vid)
     bar.close()
-    if rank == 0 and result.computed:
-        timing = {"seconds": result.seconds, "views": len(result.computed),
-                  "seconds_per_view": result.seconds_per_view, "world_size": world_size,
-                  "device": str(device)}
-        meta = {**settings, "source": str(scene.root.resolve()), "timing": timing}
+    result.timing, result.timing_source = _merge_timing(
+        previous_timing, result.seconds, len(result.computed), world_size, str(device))
+    if rank == 0 and result.computed:  # otherwise the file written above is already final
+        meta = {**settings, "source": str(scene.root.resolve()), "timing": result.timing}
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
     return result
 

@@ -1,12 +1,19 @@
 """Inference, fusion and (where ground truth exists) evaluation of scenes in one call.
 
 Per scene ``S`` under ``out_root``: ``S/`` holds the inference outputs
-(:mod:`cvptools.pipeline.infer`), ``S.ply`` the fused cloud (:mod:`cvptools.pipeline.fuse`),
+(:mod:`cvptools.pipeline.infer`), ``S.ply`` the fused cloud (:mod:`cvptools.pipeline.fuse`;
+for DTU ``scan{n}.ply``, the first name ``cvptools evaluate --dtu-root`` looks for),
 ``S/metrics.json`` the metrics and ``S/eval/`` error-coloured PLYs. ``out_root/metrics.json``
 gathers every scene and the means. Ground truth is used when present: ``depths/`` in the scene
 (depth metrics), ``points.ply`` + ``scene.json`` (synthetic scenes: point-cloud metrics inside
 the scene's ``bounds``) or, with ``dtu_eval``, DTU's ``Points/stl`` and ``ObsMask`` files for
 scenes named ``scan{n}``.
+
+``seconds_per_view`` in the metrics is the inference timing of ``S/infer.json``, that is of
+the runs that computed the views (also when this run resumed them all), and ``timing_source``
+says where it comes from (a key of :data:`~cvptools.pipeline.infer.TIMING_SOURCES`):
+``"unknown"``, with ``seconds_per_view: null``, when every view was resumed and no earlier run
+recorded a timing.
 
 Under torchrun every rank infers its share of the views; rank 0 then waits for the others
 (a gloo barrier when ``MASTER_ADDR`` is set, else by polling for the finished views) and
@@ -52,6 +59,7 @@ class SceneReport:
         depth: pooled depth metrics (None without GT depth).
         cloud: point-cloud metric summary (None without GT points).
         fuse_seconds, eval_seconds: wall times (s).
+        extra: further entries of the JSON form (e.g. the fusion thresholds).
     """
 
     scene: str
@@ -64,15 +72,25 @@ class SceneReport:
     eval_seconds: float = 0.0
     extra: dict = field(default_factory=dict)
 
+    @property
+    def seconds_per_view(self) -> float:
+        """Inference wall time per view (s) of the runs that computed the views (the timing
+        of ``infer.json``, kept across resumed runs); NaN when unknown."""
+        timing = self.inference.timing
+        if timing and timing.get("seconds_per_view") is not None:
+            return float(timing["seconds_per_view"])
+        return float("nan")
+
     def to_dict(self) -> dict:
-        """JSON form."""
+        """JSON form (``seconds_per_view`` and ``timing_source``: module docstring)."""
         inf = self.inference
         return {
             "scene": self.scene, "ply": str(self.ply), "num_points": self.num_points,
             "views_computed": len(inf.computed), "views_skipped": len(inf.skipped),
-            "seconds_per_view": inf.seconds_per_view, "fuse_seconds": self.fuse_seconds,
-            "eval_seconds": self.eval_seconds, "input_size": list(inf.plan.size),
-            "levels": inf.plan.levels, "depth": self.depth, "cloud": self.cloud, **self.extra,
+            "seconds_per_view": self.seconds_per_view, "timing_source": inf.timing_source,
+            "fuse_seconds": self.fuse_seconds, "eval_seconds": self.eval_seconds,
+            "input_size": list(inf.plan.size), "levels": inf.plan.levels,
+            "depth": self.depth, "cloud": self.cloud, **self.extra,
         }
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import os
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -363,19 +363,30 @@ class SyntheticDataset(Dataset):
             self._memory.popitem(last=False)
         return sc
 
-    def prepare(self, rank: int = 0, world: int = 1, progress: bool = False) -> None:
-        """Render and cache this rank's share of the scenes (``seeds[rank::world]``)."""
+    def prepare(self, rank: int = 0, world: int = 1, progress: bool = False,
+                should_stop: Callable[[], bool] | None = None) -> bool:
+        """Render and cache this rank's share of the scenes (``seeds[rank::world]``).
+
+        ``should_stop`` is asked before each scene (e.g. whether a SIGTERM arrived): when it
+        returns True, rendering stops there (every finished scene stays cached).
+
+        Returns:
+            False when stopped early by ``should_stop``, else True.
+        """
         todo = [s for s in self.seeds[rank::world]
                 if self._cache_path(s) is None or not self._cache_path(s).is_file()]
         if self.cache_dir is None or not todo:
-            return
+            return True
         from tqdm import tqdm
 
         for s in tqdm(todo, desc="rendering synthetic scenes", disable=not progress,
                       dynamic_ncols=True):
+            if should_stop is not None and should_stop():
+                return False
             sc = self._render(s)
             with atomic_path(self._cache_path(s)) as tmp:
                 torch.save(sc, tmp)
+        return True
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self):

@@ -245,7 +245,9 @@ class Trainer:
             self.train_set, self.val_set = build_datasets(cfg, self.out)
         for ds in (self.train_set, self.val_set):
             if isinstance(ds, SyntheticDataset):
-                ds.prepare(ctx.rank, ctx.world, progress=self.progress)
+                # a signal stops rendering between scenes (finished ones stay cached)
+                ds.prepare(ctx.rank, ctx.world, progress=self.progress,
+                           should_stop=lambda: self._stop is not None)
         barrier(ctx)
         self.train_data = EpochDataset(self.train_set, cfg.seed, cfg.augment)
         self.val_data = None if self.val_set is None else EpochDataset(self.val_set, cfg.seed)
@@ -568,6 +570,12 @@ class Trainer:
         try:
             self._setup()
             cfg = self.cfg
+            if self._stop_now():  # signalled while the data was being prepared
+                stopped = self._stop or "SIGTERM"
+                self._print(f"stopped by {stopped} before training: rerun the same command "
+                            "(rendered scenes are cached)")
+                return TrainResult(self.out, self.epoch, self.global_step, stopped,
+                                   self.last_val, self.best, None)
             if self.ctx.is_main and not self.quiet:
                 self._print(
                     f"training on {len(self.train_set)} samples"

@@ -35,6 +35,10 @@ def test_demo_writes_everything(random_checkpoint, tmp_path):
     m2 = run_demo(tmp_path, random_checkpoint, size=(80, 64), num_views=3, views_per_ref=2,
                   planes=8, device="cpu", progress=False, log=lines.append)
     assert m2["views_computed"] == 0 and m2["views_skipped"] == 3
+    # ... and reports the inference speed of the run that computed the views.
+    assert saved["seconds_per_view"] > 0 and saved["timing_source"] == "this run"
+    assert m2["seconds_per_view"] == pytest.approx(saved["seconds_per_view"])
+    assert m2["timing_source"] == "earlier run (infer.json)"
 
 
 def test_render_of_a_fused_cloud_shows_the_scene(scene8, tmp_path, gt_fusion_input):

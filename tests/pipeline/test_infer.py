@@ -221,3 +221,59 @@ def test_released_checkpoint_with_legacy_numerics(scene3, tmp_path):
     assert meta["model"]["legacy"]["variance"] is True
     with pytest.raises(ValueError, match="--legacy needs --weights"):
         load_model(None, legacy=True)
+
+
+# ------------------------------------------------------------------------------ timing
+def _timing(out: Path) -> dict | None:
+    return json.loads((out / "scene3" / "infer.json").read_text()).get("timing")
+
+
+def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_path):
+    # 64x80 input: one pyramid level, fast. Truth: the InferenceResult.seconds of each run.
+    net = load_model(random_checkpoint, planes=8)
+    kw = dict(num_views=2, size=(64, 80), progress=False, weights_name=str(random_checkpoint))
+    r1 = infer_scene(scene3, tmp_path, net, view_ids=[0], **kw)
+    t1 = _timing(tmp_path)
+    assert t1["views"] == 1 and t1["seconds"] == pytest.approx(r1.seconds)
+    assert t1["device"] == "cpu" and t1["world_size"] == 1
+    assert r1.computed == [0] and r1.timing_source == "this run" and r1.timing == t1
+
+    # Two more views on the same device: seconds and views add up.
+    r2 = infer_scene(scene3, tmp_path, net, **kw)
+    t2 = _timing(tmp_path)
+    assert r2.computed == [1, 2] and r2.skipped == [0]
+    assert t2["views"] == 3 and t2["seconds"] == pytest.approx(r1.seconds + r2.seconds)
+    assert t2["seconds_per_view"] == pytest.approx((r1.seconds + r2.seconds) / 3)
+    assert r2.timing_source == "this run and earlier runs (infer.json)" and r2.timing == t2
+
+    # Nothing left to compute: the timing of the runs that computed the views is kept.
+    r3 = infer_scene(scene3, tmp_path, net, **kw)
+    assert r3.computed == [] and r3.skipped == [0, 1, 2]
+    assert _timing(tmp_path) == t2 and r3.timing == t2
+    assert r3.timing_source == "earlier run (infer.json)"
+
+    # A previous timing of another device is not mixed in: this run's alone.
+    meta_path = tmp_path / "scene3" / "infer.json"
+    meta = json.loads(meta_path.read_text())
+    meta["timing"]["device"] = "cuda:7"
+    meta_path.write_text(json.dumps(meta))
+    view_paths(tmp_path / "scene3", 2)["confidence"].unlink()  # view 2 unfinished again
+    r4 = infer_scene(scene3, tmp_path, net, **kw)
+    assert r4.computed == [2] and r4.timing_source == "this run"
+    assert _timing(tmp_path)["views"] == 1
+    assert _timing(tmp_path)["seconds"] == pytest.approx(r4.seconds)
+
+    # --overwrite: the previous timing (1 view on cpu) is discarded, not merged.
+    r5 = infer_scene(scene3, tmp_path, net, view_ids=[1], overwrite=True, **kw)
+    assert r5.computed == [1] and r5.timing_source == "this run"
+    assert _timing(tmp_path)["views"] == 1
+    assert _timing(tmp_path)["seconds"] == pytest.approx(r5.seconds)
+
+    # An infer.json without timing (older version) and nothing computed: still none, said so.
+    meta = json.loads(meta_path.read_text())
+    del meta["timing"]
+    meta_path.write_text(json.dumps(meta))
+    r6 = infer_scene(scene3, tmp_path, net, **kw)
+    assert r6.computed == [] and r6.timing is None and r6.timing_source == "unknown"
+    assert _timing(tmp_path) is None
+    assert "plan" in json.loads(meta_path.read_text())  # the settings are still written

@@ -66,3 +66,28 @@ def test_signal_writes_resumable_checkpoint(tmp_path, sig, code):
     a = torch.load(out / "model.pt", weights_only=True)["state_dict"]
     b = torch.load(ref / "model.pt", weights_only=True)["state_dict"]
     assert differing(a, b) == []
+
+
+def test_sigterm_while_rendering_the_cache_stops_between_scenes(tmp_path, monkeypatch):
+    """A signal during the (long) synthetic-scene rendering stops after the current scene,
+    keeps what was rendered, and trains nothing."""
+    from cvptools.training import datasets as tds
+
+    rendered = []
+    real = tds.SyntheticDataset._render
+
+    def render_then_signal(self, seed):
+        rendered.append(seed)
+        if len(rendered) == 1:
+            os.kill(os.getpid(), signal.SIGTERM)  # handled by the trainer: sets the stop flag
+        return real(self, seed)
+
+    monkeypatch.setattr(tds.SyntheticDataset, "_render", render_then_signal)
+    cfg = tiny_cfg(dataset="synthetic", train_scenes=3, val_scenes=1, scene_views=2,
+                   height=32, width=40)
+    res = train(cfg, tmp_path / "run", progress=False, quiet=True)
+    assert res.interrupted == "SIGTERM" and res.global_step == 0 and res.model_path is None
+    assert len(rendered) == 1  # not the two other training scenes nor the validation scene
+    cached = list((tmp_path / "run" / "cache").rglob("scene_*.pt"))
+    assert len(cached) == 1
+    assert not (tmp_path / "run" / "last.pt").exists()
