@@ -243,6 +243,13 @@ def worker(spec: dict) -> dict:
     if spec.get("mode") == "accuracy":
         return accuracy_worker(spec)
     torch.set_num_threads(spec["threads"])
+    if spec.get("allocator", "tuned") == "tuned":
+        try:  # as the cvptools command line does (absent from older trees: then default)
+            from cvptools.runtime import tune_cpu_allocator
+        except ImportError:
+            pass
+        else:
+            tune_cpu_allocator()
     width, height, views, levels = CASES[spec["case"]]
     torch.manual_seed(0)
     cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL,
@@ -252,7 +259,9 @@ def worker(spec: dict) -> dict:
     inputs = scene(width, height, views)
     times, cpu = [], []
     with torch.inference_mode():
+        out = None
         for i in range(spec["repeats"] + 1):  # the first run warms up
+            out = None  # a pipeline writes and drops each output before the next view
             t, c = time.perf_counter(), time.process_time()
             out = net(*inputs)
             if i:
@@ -305,7 +314,8 @@ def check_flops() -> int:
 # ----------------------------------------------------------------------------- parent
 def run_case(case, precision, args, src=None, mode="time") -> dict:
     spec = {"case": case, "precision": precision, "repeats": args.repeats,
-            "threads": args.threads, "channels_last": args.channels_last, "mode": mode}
+            "threads": args.threads, "channels_last": args.channels_last, "mode": mode,
+            "allocator": args.allocator}
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     if src:
         env["PYTHONPATH"] = os.path.abspath(src) + os.pathsep + env.get("PYTHONPATH", "")
@@ -387,6 +397,10 @@ def main(argv=None) -> int:
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
                    help="force channels-last convolutions on/off (default: the library's)")
     p.add_argument("--threads", type=int, default=2, help="torch / OpenMP threads (cores)")
+    p.add_argument("--allocator", choices=("tuned", "default"), default="tuned",
+                   help="tuned: cvptools.runtime.tune_cpu_allocator() in each worker, as the "
+                        "cvptools CLI does (fixed 8 MiB glibc mmap threshold); default: glibc's "
+                        "dynamic threshold")
     p.add_argument("--compare-to", metavar="DIR", default=None,
                    help="another source tree holding cvptools/ (e.g. an export of git HEAD): "
                         "each case also runs with it, and speed / memory ratios are printed")
@@ -417,7 +431,7 @@ def main(argv=None) -> int:
     if "bf16" in precisions and not args.no_accuracy:
         header += " bf16-fp32 / spacing |"
     print(f"# CVPMVSNet forward, {args.threads} threads, M={COARSE_PLANES}/{RESIDUAL}, "
-          f"repeats {args.repeats}, channels-last {args.channels_last}")
+          f"repeats {args.repeats}, channels-last {args.channels_last}, allocator {args.allocator}")
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     results, bases = [], []

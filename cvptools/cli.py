@@ -62,6 +62,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 1
+    from cvptools.runtime import tune_cpu_allocator
+
+    tune_cpu_allocator()  # freed volume-sized tensors go back to the system (see runtime)
     try:
         return int(args.func(args) or 0)
     except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:

@@ -18,7 +18,7 @@ __all__ = ["variance_cost_volume", "VarianceCostVolume", "WARP_CHUNK_SAMPLES"]
 
 #: Inference (autograd off) warps about this many ``(b, m, h, w)`` samples at a time
 #: (~90 B of temporaries each with 16 channels; each slice also pays a per-pixel setup).
-WARP_CHUNK_SAMPLES = 2**20
+WARP_CHUNK_SAMPLES = 2**19
 
 
 def _warp_no_grad(
