@@ -25,6 +25,7 @@ CFG = dict(batch_size=4, max_steps_per_epoch=3, train_scenes=12, val_scenes=2, e
 # float64: Adam divides by sqrt(v), so float32 reduction-order noise on near-zero gradients
 # becomes lr-sized weight differences that depend on the CPU; in float64 they stay ~1e-12.
 EXACT = dict(CFG, precision="fp64")
+LAST_FEATURE_BIAS = "feature_net.layers.16.bias"
 
 
 def _worker(rank: int, world: int, port: int, out: str, cfg: dict) -> None:
@@ -48,13 +49,19 @@ def test_two_gloo_ranks_equal_single_process_with_accumulation(tmp_path):
                      quiet=True)
     single.fit()
     params = [n for n, _ in single.net.named_parameters()]
+    assert LAST_FEATURE_BIAS in params
     ref = single.net.state_dict()
     for n in params:
         # identical on both ranks (same averaged gradients, same Adam arithmetic)
         assert torch.equal(r0["state_dict"][n], r1["state_dict"][n]), n
         # equal to one process accumulating the same 2 micro-batches per step
         assert r0["state_dict"][n].dtype == torch.float64
-        torch.testing.assert_close(r0["state_dict"][n], ref[n], rtol=0, atol=1e-9)
+        # The variance cost ignores a shift shared by all views' features, so the last feature
+        # conv's bias only gets a cancelling sum of gradients, dominated by summation order
+        # (thread count): Adam normalises that noise into steps up to lr. Only bounded here.
+        atol = 3 * cfg.lr if n == LAST_FEATURE_BIAS else 1e-9
+        torch.testing.assert_close(r0["state_dict"][n], ref[n], rtol=0, atol=atol,
+                                   msg=lambda m, n=n: f"{n}: {m}")
     # the parameters really moved (3 Adam steps of lr 1e-3)
     init = type(single.net)(single.net.config).state_dict()
     assert any(not torch.allclose(init[n].double(), ref[n]) for n in params)
