@@ -45,22 +45,12 @@ RELEASED = {"160x128/3": (1.65, 0.70), "640x480/5": (12.5, 1.74), "1600x1184/5":
 
 
 # ----------------------------------------------------------------------------- scene
-def _look_at(torch, center, target, down):
-    z = target - center
-    z = z / z.norm()
-    x = torch.linalg.cross(down, z)
-    x = x / x.norm()
-    y = torch.linalg.cross(z, x)
-    E = torch.eye(4, dtype=torch.float64)
-    E[:3, :3] = torch.stack([x, y, z])
-    E[:3, 3] = -E[:3, :3] @ center
-    return E
-
-
 def scene(width: int, height: int, views: int):
     """A DTU-like ring rig (650 mm away, ~95 mm baselines, f = 1.8 W) over a textured slanted
     plane rendered analytically. Returns float32 network inputs (batch 1)."""
     import torch
+
+    from cvptools.geometry.camera import look_at
 
     Ks, Es = [], []
     target = torch.zeros(3, dtype=torch.float64)
@@ -70,7 +60,7 @@ def scene(width: int, height: int, views: int):
         ang = 2 * math.pi * i / views + 0.4
         r = 0.0 if i == 0 else 90.0 + 5.0 * (i % 3)
         c = torch.tensor([r * math.cos(ang), r * math.sin(ang), -650.0], dtype=torch.float64)
-        Es.append(_look_at(torch, c, target, down))
+        Es.append(look_at(c, target, down))
         Ks.append(torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]],
                                dtype=torch.float64))
     n = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)

@@ -4,7 +4,7 @@ Example:
     >>> from cvptools.geometry import Camera, warp_to_reference, residual_search_range
 """
 
-from cvptools.geometry.camera import DEPTH_EPS, Camera, crop_intrinsics, scale_intrinsics
+from cvptools.geometry.camera import DEPTH_EPS, Camera, crop_intrinsics, look_at, scale_intrinsics
 from cvptools.geometry.epipolar import (
     EpipolarGeometry,
     SearchRange,
@@ -29,6 +29,7 @@ from cvptools.geometry.warping import (
 __all__ = [
     "DEPTH_EPS",
     "Camera",
+    "look_at",
     "EpipolarGeometry",
     "SearchRange",
     "crop_intrinsics",

@@ -17,10 +17,41 @@ from kornia.geometry.linalg import inverse_transformation, transform_points
 
 from cvptools._validation import check_finite, check_shape, check_tensor
 
-__all__ = ["Camera", "scale_intrinsics", "crop_intrinsics", "DEPTH_EPS"]
+__all__ = ["Camera", "scale_intrinsics", "crop_intrinsics", "look_at", "DEPTH_EPS"]
 
 #: Points with camera-frame depth at or below this value count as behind the camera.
 DEPTH_EPS = 1e-6
+
+
+def look_at(center: torch.Tensor, target: torch.Tensor, down: torch.Tensor) -> torch.Tensor:
+    """World-to-camera extrinsics of a camera at ``center`` looking at ``target``.
+
+    OpenCV axes: +z along the viewing direction, +y down in the image, ``down`` the world
+    direction that should appear downwards (not parallel to the viewing direction).
+
+    Args:
+        center: ``(3,)`` camera centre in world coordinates (scene unit).
+        target: ``(3,)`` point the optical axis passes through.
+        down: ``(3,)`` world direction shown as image +y.
+
+    Returns:
+        ``(4, 4)`` world-to-camera matrix in the dtype of ``center``.
+
+    Example:
+        >>> E = look_at(torch.tensor([0., 0., -5.]), torch.zeros(3), torch.tensor([0., 1., 0.]))
+        >>> E[:3, 3]
+        tensor([0., 0., 5.])
+    """
+    z = target - center
+    z = z / z.norm()
+    x = torch.linalg.cross(down, z)
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    R = torch.stack([x, y, z])  # rows = camera axes in world coordinates
+    E = torch.eye(4, dtype=center.dtype, device=center.device)
+    E[:3, :3] = R
+    E[:3, 3] = -R @ center
+    return E
 
 
 def _factors(factor: float | Sequence[float]) -> tuple[float, float]:

@@ -13,24 +13,7 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from cvptools.geometry.camera import Camera
-
-
-def look_at(center: torch.Tensor, target: torch.Tensor, down: torch.Tensor) -> torch.Tensor:
-    """World-to-camera ``(4, 4)`` (OpenCV axes) of a camera at ``center`` looking at ``target``.
-
-    ``down`` is the world direction that should appear downwards (+y) in the image.
-    """
-    z = target - center
-    z = z / z.norm()
-    x = torch.linalg.cross(down, z)
-    x = x / x.norm()
-    y = torch.linalg.cross(z, x)
-    R = torch.stack([x, y, z])  # rows = camera axes in world coordinates
-    E = torch.eye(4, dtype=center.dtype)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ center
-    return E
+from cvptools.geometry.camera import Camera, look_at
 
 
 def _uniform(g: torch.Generator, lo: float, hi: float, n: int = 1) -> torch.Tensor:

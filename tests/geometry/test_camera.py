@@ -458,3 +458,20 @@ def test_stack_errors(make_rig):
         Camera.stack([])
     with pytest.raises(ValueError, match="image sizes"):
         Camera.stack([cams.view(0), cams.view(1).scale(0.5)])
+
+
+def test_look_at_puts_the_target_on_the_axis_and_down_at_plus_y():
+    from cvptools.geometry import look_at
+
+    c = torch.tensor([3.0, -2.0, -7.0], dtype=torch.float64)
+    t = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    down = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    E = look_at(c, t, down)
+    R = E[:3, :3]
+    torch.testing.assert_close(R @ R.T, torch.eye(3, dtype=torch.float64))
+    assert torch.det(R) > 0
+    torch.testing.assert_close(R @ c + E[:3, 3], torch.zeros(3, dtype=torch.float64))
+    cam_t = R @ t + E[:3, 3]  # target on +z at its distance
+    torch.testing.assert_close(cam_t, torch.tensor([0.0, 0.0, float((t - c).norm())],
+                                                   dtype=torch.float64))
+    assert float((R @ down)[1]) > 0 and abs(float((R @ down)[0])) < 1e-12

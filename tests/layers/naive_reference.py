@@ -12,20 +12,7 @@ import math
 
 import torch
 
-from cvptools.geometry.camera import Camera
-
-
-def look_at(center: torch.Tensor, target: torch.Tensor, down: torch.Tensor) -> torch.Tensor:
-    """World-to-camera ``(4, 4)`` (OpenCV axes) of a camera at ``center`` looking at ``target``."""
-    z = target - center
-    z = z / z.norm()
-    x = torch.linalg.cross(down, z)
-    x = x / x.norm()
-    y = torch.linalg.cross(z, x)
-    E = torch.eye(4, dtype=center.dtype)
-    E[:3, :3] = torch.stack([x, y, z])
-    E[:3, 3] = -E[:3, :3] @ center
-    return E
+from cvptools.geometry.camera import Camera, look_at
 
 
 def make_rig(
