@@ -6,43 +6,112 @@ from collections.abc import Iterable, Iterator
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import normalize_pixel_coordinates
+from kornia.geometry.conversions import convert_points_to_homogeneous
 from torch import nn
 
 from cvptools._validation import check_batch, check_shape
-from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import project_reference_rays, warp_to_reference
+from cvptools.geometry.camera import DEPTH_EPS, Camera
+from cvptools.geometry.warping import _check_hypotheses, relative_projection, warp_to_reference
 
 __all__ = ["variance_cost_volume", "VarianceCostVolume", "WARP_CHUNK_SAMPLES"]
 
 
-#: Inference (autograd off) warps about this many ``(b, m, h, w)`` samples at a time
-#: (~90 B of temporaries each with 16 channels; each slice also pays a per-pixel setup).
-WARP_CHUNK_SAMPLES = 2**19
+#: Inference (autograd off) builds the volume in blocks of reference rows holding about this
+#: many ``(b, m, h, w)`` samples: each block's warped features (~64 B a sample with 16 float32
+#: channels) stay in the CPU cache while they are accumulated, so the volume-sized running sums
+#: are read and written once per source view instead of several times.
+WARP_CHUNK_SAMPLES = 2**16
 
 
-def _warp_no_grad(
-    src_features: torch.Tensor, ref: Camera, src: Camera, depth_hypotheses: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`~cvptools.geometry.warp_to_reference` with the validity mask applied in place.
+def _rows_per_block(B: int, M: int, H: int, W: int) -> int:
+    return max(1, min(H, WARP_CHUNK_SAMPLES // max(1, B * M * W)))
 
-    Bit-identical to it (tested) with one volume-sized temporary fewer; inference only.
+
+def _variance_no_grad(
+    ref_features: torch.Tensor,
+    src_features: Iterator[torch.Tensor],
+    ref: Camera,
+    srcs: Camera,
+    depth_hypotheses: torch.Tensor,
+) -> torch.Tensor:
+    """Inference form of :func:`variance_cost_volume`, bit-identical to it (tested).
+
+    The same arithmetic as :func:`~cvptools.geometry.warp_to_reference` plus the running
+    sums, reordered: per source view, blocks of reference rows are projected, sampled and
+    accumulated while they are in the cache, and the last view turns each block into its
+    variance at once. Invalid samples get a grid point far outside the image, so
+    ``grid_sample`` returns exact zeros and no volume-sized mask product is needed.
     """
-    B, _, Hs, Ws = src_features.shape
-    H, W = ref.image_size
-    pix, front = project_reference_rays(ref, src, depth_hypotheses)
-    M = pix.shape[1]
-    u, v = pix[..., 0], pix[..., 1]
-    valid = front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
-    norm = normalize_pixel_coordinates(pix, Hs, Ws).to(src_features.dtype)
-    del pix, u, v, front
-    sampled = F.grid_sample(
-        src_features, norm.reshape(B, M * H, W, 2), mode="bilinear", padding_mode="zeros",
-        align_corners=True,
-    )
-    del norm
-    # A float mask (as warp_to_reference multiplies by): mul_ by a bool tensor is ~2x slower.
-    return sampled.view(B, -1, M, H, W).mul_(valid.unsqueeze(1).to(sampled.dtype)), valid
+    B, C, H, W = ref_features.shape
+    N = srcs.batch_shape[1]
+    M = depth_hypotheses.shape[1]
+    d_all = _check_hypotheses(depth_hypotheses, B, H, W)  # (B, M, H, W), planes broadcast
+    dtype = ref_features.dtype
+    total = torch.empty(B, C, M, H, W, dtype=dtype, device=ref_features.device)
+    out = torch.empty_like(total)
+    count = torch.empty(B, 1, M, H, W, dtype=dtype, device=ref_features.device)
+    ref_sq = ref_features * ref_features
+    rows = _rows_per_block(B, M, H, W)
+    grid = convert_points_to_homogeneous(ref.pixel_grid().to(d_all.dtype))  # (H, W, 3)
+    i = -1
+    for feat in src_features:
+        i += 1
+        # grid_sample reads a pixel's channels from one cache line in channels_last:
+        # ~2.5x faster on CPU, same values.
+        feat = feat.contiguous(memory_format=torch.channels_last)
+        src = srcs.view(i)
+        Hs, Ws = src.image_size
+        A, b = relative_projection(ref, src)
+        A, b = A.to(d_all.dtype), b.to(d_all.dtype)
+        rays = torch.einsum("bij,hwj->bhwi", A, grid)  # (B, H, W, 3), as project_reference_rays
+        # normalize_pixel_coordinates' arithmetic (bit-identical); a singleton axis maps to 0.
+        scale = torch.tensor([2.0 / (Ws - 1.0) if Ws > 1 else 1.0,
+                              2.0 / (Hs - 1.0) if Hs > 1 else 1.0], dtype=d_all.dtype,
+                             device=d_all.device)
+        offset = torch.tensor([-1.0 if Ws > 1 else 0.0, -1.0 if Hs > 1 else 0.0],
+                              dtype=d_all.dtype, device=d_all.device)
+        far_outside = Ws > 1 and Hs > 1  # else every grid point samples the one row/column
+        for r0 in range(0, H, rows):
+            r1 = min(H, r0 + rows)
+            x = d_all[:, :, r0:r1].unsqueeze(-1) * rays[:, None, r0:r1] + b[:, None, None, None]
+            z = x[..., 2]
+            front = z > DEPTH_EPS
+            pix = x[..., :2] / torch.where(front, z, torch.ones_like(z)).unsqueeze(-1)
+            del x, z
+            u, v = pix[..., 0], pix[..., 1]
+            valid = front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+            norm = (scale * pix + offset).to(feat.dtype)
+            if far_outside:
+                norm.masked_fill_(~valid.unsqueeze(-1), _OUTSIDE)
+            del pix, u, v, front
+            warped = F.grid_sample(
+                feat, norm.reshape(B, -1, W, 2), mode="bilinear", padding_mode="zeros",
+                align_corners=True,
+            ).view(B, C, M, r1 - r0, W)
+            del norm
+            seen = valid.unsqueeze(1).to(dtype)
+            if not far_outside:
+                warped = warped * seen
+            t, q, c = (a[:, :, :, r0:r1] for a in (total, out, count))
+            if i == 0:  # the reference is counted once, with the first view
+                torch.add(warped, ref_features[:, :, None, r0:r1], out=t)
+                torch.addcmul(ref_sq[:, :, None, r0:r1], warped, warped, out=q)
+                torch.add(seen, 1, out=c)
+            else:
+                t.add_(warped)
+                q.addcmul_(warped, warped)
+                c.add_(seen)
+            if i == N - 1:  # E[f^2] - E[f]^2, clamping rounding below zero
+                t.div_(c)
+                q.div_(c).addcmul_(t, t, value=-1).clamp_min_(0)
+            del warped, seen, valid
+        del feat
+    return out
+
+
+#: Normalised grid coordinate of invalid samples: all four bilinear taps fall outside any
+#: image of width or height >= 2, so zero padding makes the sample exactly 0.
+_OUTSIDE = -4.0
 
 
 def _source_views(
@@ -86,8 +155,10 @@ def variance_cost_volume(
     kept, so peak memory does not grow with ``N`` and no ``(B, V, C, M, H, W)`` tensor exists.
     ``src_features`` may be an iterable (e.g. a generator computing each view's features when
     it is needed), so only one source view's features need to exist at a time. With autograd
-    off, each view is warped in equal slices of hypotheses (about :data:`WARP_CHUNK_SAMPLES`
-    samples), which bounds the temporary memory and gives bit-identical results.
+    off, each view is warped and accumulated in blocks of reference rows (about
+    :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the CPU cache) and the last
+    view finishes each block's variance at once: the same values bit for bit, with the
+    temporary memory bounded by one block and ~2.5x less time at 640x480.
 
     Args:
         ref_features: ``(B, C, H, W)`` reference features.
@@ -110,40 +181,25 @@ def variance_cost_volume(
         N = srcs.batch_shape[1] if len(srcs.batch_shape) == 2 else "N"
     if tuple(srcs.batch_shape) != (B, N):
         raise ValueError(f"srcs must have batch shape ({B}, {N}), got {tuple(srcs.batch_shape)}")
+    if not torch.is_grad_enabled() and N != 0:
+        return _variance_no_grad(
+            ref_features, _source_views(src_features, B, C, srcs), ref, srcs, depth_hypotheses
+        )
     M = depth_hypotheses.shape[1]
     H, W = ref.image_size
     ref_vol = ref_features.unsqueeze(2)  # (B, C, 1, H, W), broadcast over hypotheses
     total = ref_vol.expand(-1, -1, M, -1, -1).clone()
     total_sq = (ref_vol * ref_vol).expand(-1, -1, M, -1, -1).clone()
     count = torch.ones(B, 1, M, H, W, dtype=ref_features.dtype, device=ref_features.device)
-    # Autograd keeps every warped volume anyway: slicing only pays off without it.
-    step = M
-    if not torch.is_grad_enabled():  # equal slices of at most WARP_CHUNK_SAMPLES samples
-        slices = -(-M * B * H * W // WARP_CHUNK_SAMPLES)
-        step = -(-M // slices)
     i = -1  # no enumerate(): its reused result tuple would keep the last view alive
     for feat in _source_views(src_features, B, C, srcs):
         i += 1
-        if not torch.is_grad_enabled():
-            # grid_sample reads a pixel's channels from one cache line in channels_last:
-            # ~2.5x faster on CPU, same values (the output stays contiguous).
-            feat = feat.contiguous(memory_format=torch.channels_last)
-        src = srcs.view(i)
-        for m0 in range(0, M, step):
-            m1 = min(M, m0 + step)
-            hyp = depth_hypotheses if (m0, m1) == (0, M) else depth_hypotheses[:, m0:m1]
-            warp = warp_to_reference if torch.is_grad_enabled() else _warp_no_grad
-            warped, valid = warp(feat, ref, src, hyp)
-            # In place: peak memory stays at the two accumulators plus one warped slice.
-            if (m0, m1) == (0, M):
-                total.add_(warped)
-                total_sq.addcmul_(warped, warped)
-                count.add_(valid.unsqueeze(1))
-            else:
-                total[:, :, m0:m1].add_(warped)
-                total_sq[:, :, m0:m1].addcmul_(warped, warped)
-                count[:, :, m0:m1].add_(valid.unsqueeze(1))
-            del warped, valid
+        warped, valid = warp_to_reference(feat, ref, srcs.view(i), depth_hypotheses)
+        # In place: peak memory stays at the two accumulators plus one warped volume.
+        total.add_(warped)
+        total_sq.addcmul_(warped, warped)
+        count.add_(valid.unsqueeze(1))
+        del warped, valid
         del feat
     mean = total.div_(count)
     # E[f^2] - E[f]^2; clamp the rounding error that can make it slightly negative.

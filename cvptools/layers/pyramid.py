@@ -103,7 +103,7 @@ class FeatureNet(nn.Module):
 
     fast_inference: bool = True
     channels_last: bool = True
-    tile_pixels: int | None = 2**18
+    tile_pixels: int | None = 2**16
 
     def __init__(
         self,

@@ -165,28 +165,41 @@ def _cost_setup():
     return ref, srcs, ref_f, src_f, hyp
 
 
-def test_sliced_lazy_cost_volume_is_bit_identical(monkeypatch):
+@pytest.mark.parametrize("chunk", [1, 2 * 5 * 8 * 2, 2 * 5 * 8 * 4 + 7, 10**6])
+def test_blocked_lazy_cost_volume_is_bit_identical(monkeypatch, chunk):
+    """The inference path (row blocks, far-outside grid points for invalid samples, variance
+    finished per block) equals the autograd path bit for bit: blocks of 1, 2 and 4 rows (the
+    last one short) and the whole image."""
     ref, srcs, ref_f, src_f, hyp = _cost_setup()
-    whole = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)  # autograd on: no slicing
-    monkeypatch.setattr(cost_volume_module, "WARP_CHUNK_SAMPLES", 2 * 6 * 8 * 2)
+    whole = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)  # autograd on
+    whole_planes = variance_cost_volume(ref_f, src_f, ref, srcs, hyp[:, :, 0, 0])
+    _, valid = warp_to_reference(src_f[:, 1], ref, srcs.view(1), hyp)
+    assert 0.2 < float(valid.double().mean()) < 0.95  # samples fall outside: masking matters
+    monkeypatch.setattr(cost_volume_module, "WARP_CHUNK_SAMPLES", chunk)
     with torch.no_grad():
-        sliced = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+        blocked = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
         lazy = variance_cost_volume(ref_f, (src_f[:, i] for i in range(3)), ref, srcs, hyp)
         planes = variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs, hyp[:, :, 0, 0])
-    assert torch.equal(sliced, whole) and torch.equal(lazy, whole)
-    torch.testing.assert_close(
-        planes, variance_cost_volume(ref_f, src_f, ref, srcs, hyp[:, :, 0, 0]), rtol=0, atol=0
-    )
+        one = variance_cost_volume(ref_f, src_f[:, :1], ref, srcs[:, :1], hyp)
+    assert torch.equal(blocked, whole) and torch.equal(lazy, whole)
+    assert torch.equal(planes, whole_planes)
+    one_grad = variance_cost_volume(ref_f, src_f[:, :1], ref, srcs[:, :1], hyp)
+    assert torch.equal(one, one_grad)
 
 
-def test_inference_warp_is_bit_identical_to_warp_to_reference():
-    ref, srcs, _, src_f, hyp = _cost_setup()
-    for h in (hyp, hyp[:, :, 0, 0]):
-        want, want_valid = warp_to_reference(src_f[:, 1], ref, srcs.view(1), h)
-        with torch.no_grad():
-            got, valid = cost_volume_module._warp_no_grad(src_f[:, 1], ref, srcs.view(1), h)
-        assert 0 < float(valid.double().mean()) < 1
-        assert torch.equal(valid, want_valid) and torch.equal(got, want)
+def test_blocked_cost_volume_single_row_source_images():
+    """A source image one pixel high cannot push invalid samples outside it (every grid
+    point samples its one row): the inference path masks them instead."""
+    cams = make_rig(6, 4, [(6, 8), (1, 9)], batch=1)
+    ref, srcs = cams[0], Camera.stack(cams[1:], dim=1)
+    g = torch.Generator().manual_seed(2)
+    ref_f = torch.rand(1, 3, 6, 8, generator=g, dtype=torch.float64)
+    src_f = torch.rand(1, 1, 3, 1, 9, generator=g, dtype=torch.float64)
+    hyp = 8 + 4 * torch.rand(1, 5, 6, 8, generator=g, dtype=torch.float64)
+    want = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+    with torch.no_grad():
+        got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+    assert torch.equal(got, want)
 
 
 def test_lazy_sources_are_checked():
