@@ -11,6 +11,33 @@ from cvptools.layers import _fastconv as fc
 __all__ = ["ConvBnReLU3d", "CostRegularization3D"]
 
 
+#: Voxels per block in :func:`_channel_stats` (cache-sized).
+_STATS_BLOCK = 2**14
+
+
+def _channel_stats(y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and biased variance of ``(B, C, ...)`` over all but dim 1.
+
+    ``torch.var_mean`` over a ``channels_last_3d`` volume runs at ~1 GB/s on CPU; this sums
+    cache-sized blocks of the ``(voxels, C)`` view around a subsample mean (no cancellation
+    when the mean is large against the spread) and accumulates them in float64: ~3x faster
+    and as accurate.
+    """
+    C = y.shape[1]
+    z = y.movedim(1, -1).reshape(-1, C)  # a view for channels-last layouts
+    n = z.shape[0]
+    c = z[:: max(1, n // 4096)].mean(0)
+    s1 = torch.zeros(C, dtype=torch.float64, device=y.device)
+    s2 = torch.zeros(C, dtype=torch.float64, device=y.device)
+    for r0 in range(0, n, _STATS_BLOCK):
+        zc = z[r0:r0 + _STATS_BLOCK] - c
+        s1 += zc.sum(0, dtype=torch.float64)
+        s2 += (zc * zc).sum(0, dtype=torch.float64)
+    m = s1 / n
+    var = (s2 / n - m * m).clamp_min(0)
+    return (m + c).to(y.dtype), var.to(y.dtype)
+
+
 class ConvBnReLU3d(nn.Sequential):
     """``Conv3d`` (no bias) + ``BatchNorm3d`` + ``ReLU``; 3x3x3, padding 1."""
 
@@ -145,6 +172,103 @@ class CostRegularization3D(nn.Module):
             None if self.prob0.bias is None else self.prob0.bias.to(dtype),
         )
         return p
+
+    def forward_volume_stats(self, cost: torch.Tensor) -> torch.Tensor:
+        """Inference logits with every BatchNorm using each sample's own statistics.
+
+        Each BatchNorm normalises with the mean and biased variance of its input over
+        ``(M, H, W)`` of one sample, as a training-mode BatchNorm does for a batch of one
+        (running averages neither used nor updated): the ``norm_stats="volume"`` mode of
+        :class:`~cvptools.models.CVPConfig`. Autograd off and eval mode (or
+        ``fast_inference`` False, or any module not the released structure) run the plain
+        modules this way; otherwise each conv is a oneDNN primitive in ``channels_last_3d``
+        layout followed by one in-place affine + ReLU from the volume's statistics (float32
+        statistics under bf16 autocast). Statistics need the whole volume, so there is no
+        tiling: memory is that of the untiled network.
+
+        Args:
+            cost: ``(B, C, M, H, W)`` with even ``M``, ``H``, ``W``.
+
+        Returns:
+            ``(B, M, H, W)`` logits (the autocast dtype, or ``cost``'s).
+        """
+        check_shape(cost, "cost", ("B", self.in_channels, "M", "H", "W"))
+        M, H, W = cost.shape[-3:]
+        if M % 2 or H % 2 or W % 2:
+            raise ValueError(
+                f"cost volume needs even hypotheses, height and width for the stride-2 stage, "
+                f"got M={M}, H={H}, W={W}"
+            )
+        if not self._can_run_fast():
+            return self._forward_batch_stats(cost)
+        dtype = fc.autocast_dtype(cost)
+        fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
+        p = self._unfolded(dtype, fmt)
+        return torch.cat([
+            self._run_volume_stats(p, [c.unsqueeze(0).to(dtype).contiguous(memory_format=fmt)])
+            for c in cost
+        ])
+
+    def _forward_batch_stats(self, cost: torch.Tensor) -> torch.Tensor:
+        """The plain modules, one sample at a time, BatchNorm on that sample's statistics."""
+        norms = [m for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        saved = [(m.training, m.momentum, None if m.num_batches_tracked is None
+                  else m.num_batches_tracked.clone()) for m in norms]
+        try:
+            for m in norms:
+                m.train()
+                m.momentum = 0.0  # batch statistics; running averages unchanged
+            return torch.cat([self(c.unsqueeze(0)) for c in cost])
+        finally:
+            for m, (training, momentum, tracked) in zip(norms, saved):
+                m.train(training)
+                m.momentum = momentum
+                if tracked is not None:
+                    m.num_batches_tracked.copy_(tracked)
+
+    def _unfolded(self, dtype: torch.dtype, fmt: torch.memory_format) -> dict:
+        """Per layer ``(weight, stride, transposed, bn)``; stride-1 transposed convs as convs."""
+        p = {}
+        for name, (conv, bn, _) in self._blocks():
+            w, transposed = conv.weight, isinstance(conv, nn.ConvTranspose3d)
+            if transposed and conv.stride == (1, 1, 1):
+                w, transposed = w.transpose(0, 1).flip(2, 3, 4), False
+            p[name] = (w.to(dtype).contiguous(memory_format=fmt), conv.stride[0], transposed, bn)
+        p["prob0"] = (
+            self.prob0.weight.to(dtype).contiguous(memory_format=fmt),
+            None if self.prob0.bias is None else self.prob0.bias.to(dtype),
+        )
+        return p
+
+    @staticmethod
+    def _run_volume_stats(p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
+        def block(name: str, y: torch.Tensor) -> torch.Tensor:
+            w, stride, transposed, bn = p[name]
+            if transposed:
+                y = fc.conv_transpose3d(y, w, None, stride=stride, padding=1,
+                                        output_padding=stride - 1)
+            else:
+                y = fc.conv(y, w, None, stride=stride)
+            z = y if y.dtype in (torch.float32, torch.float64) else y.float()
+            mean, var = _channel_stats(z)
+            scale = torch.rsqrt(var + bn.eps)
+            if bn.weight is not None:
+                scale = scale * bn.weight.to(scale.dtype)
+            shift = -mean * scale
+            if bn.bias is not None:
+                shift = shift + bn.bias.to(scale.dtype)
+            shape = (1, -1, 1, 1, 1)
+            z = z.mul_(scale.view(shape)).add_(shift.view(shape)).relu_()
+            return z if z.dtype == y.dtype else z.to(y.dtype)
+
+        c0 = block("conv0a", block("conv0", inputs.pop()))
+        c2 = block("conv2a", block("conv2", block("conv1", c0)))
+        y = block("conv4a", block("conv4", block("conv3", c2)))
+        y = block("conv5", y).add_(c2)
+        del c2
+        y = block("conv6", y).add_(c0)
+        del c0
+        return fc.conv(y, *p["prob0"])[:, 0]
 
     @staticmethod
     def _run_fast(p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:

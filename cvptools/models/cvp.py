@@ -229,6 +229,10 @@ class CVPMVSNet(nn.Module):
         self, cost: torch.Tensor, low_precision: bool = True
     ) -> torch.Tensor:
         """Eval-mode regularisation with each sample's own BatchNorm statistics."""
+        if isinstance(self.regularizer, CostRegularization3D):  # its fast inference path
+            with self._autocast(cost.device, low_precision):
+                logits = self.regularizer.forward_volume_stats(cost)
+            return logits.to(_work_dtype(cost))
         norms = [m for m in self.regularizer.modules()
                  if isinstance(m, nn.modules.batchnorm._BatchNorm)]
         saved = [(m.momentum, m.num_batches_tracked.clone()

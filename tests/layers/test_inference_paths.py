@@ -3,6 +3,8 @@ compute what the plain layers compute."""
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from naive_reference import make_rig
@@ -229,3 +231,72 @@ def test_fast_paths_fall_back_without_onednn(monkeypatch):
         got, got_f = net(x), fnet(img)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
     torch.testing.assert_close(got_f, want_f, rtol=0, atol=1e-5 * float(want_f.abs().max()))
+
+
+def _volume_stats_truth(net, x):
+    """Independent truth: float64 copies of the plain modules in training mode, one sample at
+    a time (a training BatchNorm normalises with the batch's own mean and biased variance)."""
+    ref = copy.deepcopy(net).double().train()
+    with torch.no_grad():
+        return torch.cat([ref(c[None].double()) for c in x])
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_volume_stats_fast_path_matches_training_mode_batchnorm(channels_last):
+    net = _regularizer(5)
+    net.channels_last = channels_last
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 16, 6, 20, 24, generator=g)
+    x[1] = 3 * x[1] + 2  # other statistics: per-sample normalisation must differ from pooled
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    want = _volume_stats_truth(net, x)
+    with torch.no_grad():
+        assert net._can_run_fast()
+        got = net.forward_volume_stats(x)
+        net.fast_inference = False
+        slow = net.forward_volume_stats(x)
+        net.fast_inference = True
+        running = net(x)
+    scale = float(want.abs().max())
+    assert got.shape == (2, 6, 20, 24) and got.dtype == torch.float32
+    torch.testing.assert_close(got.double(), want, rtol=0, atol=2e-5 * scale)
+    torch.testing.assert_close(slow.double(), want, rtol=0, atol=2e-5 * scale)
+    assert float((running.double() - want).abs().max()) > 1e-2 * scale  # the modes differ
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # running stats untouched
+    assert not any(m.training for m in net.modules())
+    assert {m.momentum for m in net.modules() if isinstance(m, torch.nn.BatchNorm3d)} == {0.1}
+
+
+def test_volume_stats_bf16_close_to_float32():
+    net = _regularizer(6)
+    x = torch.randn(1, 16, 6, 20, 24, generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        want = net.forward_volume_stats(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = net.forward_volume_stats(x)
+    assert got.dtype == torch.bfloat16
+    scale = float(want.abs().max())
+    err = (got.float() - want).abs()
+    assert float(err.max()) < 0.05 * scale and float(err.mean()) < 0.01 * scale
+
+
+def test_volume_stats_refuse_odd_sizes():
+    with pytest.raises(ValueError, match="even"):
+        _regularizer().forward_volume_stats(torch.zeros(1, 16, 5, 8, 8))
+
+
+@pytest.mark.parametrize("fmt", [torch.channels_last_3d, torch.contiguous_format])
+def test_channel_stats_match_float64_var_mean(fmt, monkeypatch):
+    from cvptools.layers import regularization as reg
+
+    monkeypatch.setattr(reg, "_STATS_BLOCK", 1000)  # several blocks, the last one short
+    g = torch.Generator().manual_seed(7)
+    y = torch.rand(1, 5, 4, 30, 41, generator=g)
+    y[:, 2] = 100 + 0.01 * y[:, 2]  # mean 10^4 spreads: naive E[x^2] - E[x]^2 would cancel
+    y = y.contiguous(memory_format=fmt)
+    var_t, mean_t = torch.var_mean(y.double(), dim=(0, 2, 3, 4), correction=0)
+    mean, var = reg._channel_stats(y)
+    assert mean.dtype == var.dtype == torch.float32
+    torch.testing.assert_close(mean.double(), mean_t, rtol=1e-6, atol=0)
+    torch.testing.assert_close(var.double(), var_t, rtol=1e-4, atol=0)
