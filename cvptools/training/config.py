@@ -83,6 +83,10 @@ class TrainConfig:
         max_val_samples: cap on validation samples (0 = the whole split).
         thresholds: validation thresholds in scene units (mm for DTU): share of GT-valid
             pixels with ``|error| <= t``.
+        val_norm_stats: BatchNorm statistics of the network in eval mode, i.e. of validation
+            (and so of ``best.pt``'s choice) and of the exported ``model.pt``: ``"running"``
+            (running averages, as released) or ``"volume"`` (each cost volume's own, see
+            :attr:`cvptools.models.CVPConfig.norm_stats`). Training steps are unaffected.
     """
 
     dataset: str = "synthetic"
@@ -120,6 +124,7 @@ class TrainConfig:
     max_steps_per_epoch: int = 0
     max_val_samples: int = 0
     thresholds: tuple[float, ...] = field(default=(1.0, 2.0, 4.0))
+    val_norm_stats: str = "running"
 
     def __post_init__(self) -> None:
         self.milestones = tuple(int(m) for m in self.milestones)
@@ -139,6 +144,10 @@ class TrainConfig:
         need(self.precision in TRAIN_PRECISIONS,
              f"precision must be one of {TRAIN_PRECISIONS}, got {self.precision!r}")
         need(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
+        from cvptools.models.cvp import NORM_STATS
+
+        need(self.val_norm_stats in NORM_STATS,
+             f"val_norm_stats must be one of {NORM_STATS}, got {self.val_norm_stats!r}")
         need(self.dtu_light in ("random", "all") + tuple(str(i) for i in range(7)),
              f"dtu_light must be 'random', 'all' or 0..6, got {self.dtu_light!r}")
         for name in ("height", "width", "levels", "num_views", "batch_size", "accumulate",
@@ -208,6 +217,7 @@ class TrainConfig:
             coarse_planes=self.coarse_planes,
             residual_hypotheses=self.residual_hypotheses,
             precision="bf16" if self.precision == "bf16" else "fp32",
+            norm_stats=self.val_norm_stats,
         )
 
 
@@ -271,6 +281,9 @@ _HELP = {
     "max_val_samples": "cap on validation samples per epoch (0 = whole split)",
     "thresholds": "comma-separated validation thresholds in scene units, e.g. mm "
                   "(default 1,2,4)",
+    "val_norm_stats": "BatchNorm statistics of validation and of model.pt: running (running "
+                      "averages, as released) or volume (each cost volume's own; default "
+                      "running)",
 }
 
 

@@ -161,3 +161,26 @@ def test_dataloader_workers_do_not_change_the_result(tmp_path):
     a = load_checkpoint(tmp_path / "w0" / "last.pt")["state_dict"]
     b = load_checkpoint(tmp_path / "w1" / "last.pt")["state_dict"]
     assert differing(a, b) == []
+
+
+def test_val_norm_stats_selects_validation_and_export_statistics(tmp_path):
+    """val_norm_stats="volume" validates (and exports) with each cost volume's BatchNorm
+    statistics and leaves the training steps bit-identical to the default run."""
+    runs = {}
+    for mode in ("running", "volume"):
+        out = tmp_path / mode
+        tr = Trainer(tiny_cfg(val_norm_stats=mode, max_steps_per_epoch=3), out,
+                     progress=False, quiet=True)
+        tr.fit()
+        runs[mode] = (tr, out)
+    (tr_r, out_r), (tr_v, out_v) = runs["running"], runs["volume"]
+    assert not differing(tr_r.net.state_dict(), tr_v.net.state_dict())  # same training
+    val_r, val_v = rows(out_r, "val")[0], rows(out_v, "val")[0]
+    assert float(val_r["mae"]) != float(val_v["mae"])
+    # The volume run's validation is the trained network evaluated with volume statistics.
+    net = CVPMVSNet.load(out_v / "model.pt")
+    assert net.config.norm_stats == "volume"
+    assert CVPMVSNet.load(out_r / "model.pt").config.norm_stats == "running"
+    assert tr_v.validate()["mae"] == pytest.approx(float(val_v["mae"]), rel=1e-6)
+    with pytest.raises(ValueError, match="val_norm_stats"):
+        tiny_cfg(val_norm_stats="batch")
