@@ -361,9 +361,14 @@ def targets(results: list[dict]) -> list[tuple[str, str, bool | None]]:
         lambda r: r["peak_rss_gib"] <= 3.5, lambda r: f"{r['peak_rss_gib']:.2f} GiB")
     add("bf16 640x480/5: <= 3 s", ("640x480/5", "bf16"), lambda r: r["median_s"] <= 3.0,
         lambda r: f"{r['median_s']:.2f} s")
-    add("bf16 640x480/5: median abs(bf16 - fp32) < 0.1 finest spacing", ("640x480/5", "bf16"),
-        lambda r: r.get("bf16_vs_fp32_median", 1e9) < 0.1,
-        lambda r: f"{r.get('bf16_vs_fp32_median', float('nan')):.3f}")
+    acc = get.get(("640x480/5", "bf16"))
+    if acc is not None and "bf16_vs_fp32_median" in acc:
+        m = acc["bf16_vs_fp32_median"]
+        out.append(("bf16 640x480/5: median abs(bf16 - fp32) < 0.1 finest spacing",
+                    f"{m:.3f}", m < 0.1))
+    else:  # not run (--no-accuracy or no bf16 case)
+        out.append(("bf16 640x480/5: median abs(bf16 - fp32) < 0.1 finest spacing",
+                    "not run", None))
     for prec in ("fp32", "bf16"):
         a, b = get.get(("640x480/3", prec)), get.get(("640x480/10", prec))
         if a and b:

@@ -3,7 +3,9 @@
 For each of ``--scenes`` test seeds (``cvptools.data.synthetic.TEST_SEEDS``, never used for
 training) a scene is rendered at ``--size`` and the network estimates the depth of one
 reference view from it and its ``--views - 1`` best source views (pair.txt order). Metrics are
-computed on GT-valid pixels: mean absolute error (mm) and the share within 1, 2 and 4 mm.
+computed on GT-valid pixels: mean absolute error (mm) and the share within 1, 2 and 4 mm,
+plus the same split at depth discontinuities (``depth_edge_mask``: pixels within
+``--edge-band`` px of a GT depth jump over ``--edge-jump`` mm) and on the surfaces elsewhere.
 
 Example:
     python benchmarks/heldout_depth.py --scenes 10 --size 640x480 --views 5 --planes 96
@@ -20,7 +22,7 @@ import torch
 
 from cvptools.data.synthetic import TEST_SEEDS, make_scene
 from cvptools.models import CVPMVSNet
-from cvptools.pipeline.evaluate import depth_metrics
+from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
 
 
 def main() -> None:
@@ -34,6 +36,10 @@ def main() -> None:
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
     p.add_argument("--ref-view", type=int, default=0, help="reference view id in the rig")
+    p.add_argument("--edge-band", type=int, default=4,
+                   help="half-width (px) of the band around GT depth discontinuities")
+    p.add_argument("--edge-jump", type=float, default=10.0,
+                   help="GT depth range (mm) within a band window that counts as a discontinuity")
     p.add_argument("--json", default=None, help="write the per-scene and pooled table here")
     args = p.parse_args()
     w, h = (int(x) for x in args.size.split("x"))
@@ -49,8 +55,10 @@ def main() -> None:
     else:
         net = CVPMVSNet.pretrained(**overrides)
     rows, pooled_err, pooled_n, pooled_within = [], 0.0, 0, np.zeros(3)
+    split = {"edge": [0.0, 0], "surface": [0.0, 0]}  # abs error sum, pixels
     t_net = 0.0
-    print(f"{'seed':>6} {'mae mm':>8} {'<1mm':>7} {'<2mm':>7} {'<4mm':>7} {'s/view':>7}")
+    print(f"{'seed':>6} {'mae mm':>8} {'<1mm':>7} {'<2mm':>7} {'<4mm':>7} {'s/view':>7} "
+          f"{'edge px':>7} {'mae edge':>8} {'mae surf':>8}")
     for i in range(args.scenes):
         seed = TEST_SEEDS[i]
         scene = make_scene(seed, width=w, height=h, num_views=args.rig_views, point_spacing=None)
@@ -68,23 +76,39 @@ def main() -> None:
         dt = time.perf_counter() - t0
         t_net += dt
         m = depth_metrics(out.depth[0], scene.depths[ref])
+        edges = depth_edge_mask(scene.depths[ref], args.edge_band, args.edge_jump)
+        for name, mask in (("edge", edges), ("surface", ~edges)):
+            part = depth_metrics(out.depth[0], scene.depths[ref], mask=mask)
+            split[name][0] += part["abs_error_sum"]
+            split[name][1] += part["valid_pixels"]
+            m[f"mae_{name}"] = part["mae"]
+        m["edge_share"] = float(edges.sum() / max(m["valid_pixels"], 1))
         rows.append({"seed": seed, "seconds": dt, **m})
         n = m["valid_pixels"]
         pooled_n += n
         pooled_err += m["abs_error_sum"]
         pooled_within += n * np.array([m["within_1"], m["within_2"], m["within_4"]])
         print(f"{seed:>6} {m['mae']:>8.3f} {m['within_1']:>7.3f} {m['within_2']:>7.3f} "
-              f"{m['within_4']:>7.3f} {dt:>7.2f}", flush=True)
+              f"{m['within_4']:>7.3f} {dt:>7.2f} {m['edge_share']:>7.3f} "
+              f"{m['mae_edge']:>8.3f} {m['mae_surface']:>8.3f}", flush=True)
     pooled = {
         "mae": pooled_err / max(pooled_n, 1),
         "within_1": pooled_within[0] / max(pooled_n, 1),
         "within_2": pooled_within[1] / max(pooled_n, 1),
         "within_4": pooled_within[2] / max(pooled_n, 1),
         "seconds_per_view": t_net / max(args.scenes, 1),
+        "edge_share": split["edge"][1] / max(pooled_n, 1),
+        "mae_edge": split["edge"][0] / max(split["edge"][1], 1),
+        "mae_surface": split["surface"][0] / max(split["surface"][1], 1),
+        "edge_error_share": split["edge"][0] / max(pooled_err, 1e-12),
     }
     print(f"{'pooled':>6} {pooled['mae']:>8.3f} {pooled['within_1']:>7.3f} "
           f"{pooled['within_2']:>7.3f} {pooled['within_4']:>7.3f} "
-          f"{pooled['seconds_per_view']:>7.2f}")
+          f"{pooled['seconds_per_view']:>7.2f} {pooled['edge_share']:>7.3f} "
+          f"{pooled['mae_edge']:>8.3f} {pooled['mae_surface']:>8.3f}")
+    print(f"pixels within {args.edge_band} px of a depth jump > {args.edge_jump:g} mm: "
+          f"{100 * pooled['edge_share']:.1f}% of the valid pixels, "
+          f"{100 * pooled['edge_error_share']:.1f}% of the absolute error")
     if args.json:
         from cvptools._atomic import atomic_write_text
 

@@ -50,7 +50,6 @@ def _variance_no_grad(
     total = torch.empty(B, C, M, H, W, dtype=dtype, device=ref_features.device)
     out = torch.empty_like(total)
     count = torch.empty(B, 1, M, H, W, dtype=dtype, device=ref_features.device)
-    ref_sq = ref_features * ref_features
     rows = _rows_per_block(B, M, H, W)
     grid = convert_points_to_homogeneous(ref.pixel_grid().to(d_all.dtype))  # (H, W, 3)
     i = -1
@@ -94,8 +93,10 @@ def _variance_no_grad(
                 warped = warped * seen
             t, q, c = (a[:, :, :, r0:r1] for a in (total, out, count))
             if i == 0:  # the reference is counted once, with the first view
-                torch.add(warped, ref_features[:, :, None, r0:r1], out=t)
-                torch.addcmul(ref_sq[:, :, None, r0:r1], warped, warped, out=q)
+                rf = ref_features[:, :, None, r0:r1]
+                torch.add(warped, rf, out=t)
+                torch.addcmul(rf * rf, warped, warped, out=q)
+                del rf
                 torch.add(seen, 1, out=c)
             else:
                 t.add_(warped)

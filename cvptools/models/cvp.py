@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CVPConfig", "CVPOutput", "CVPMVSNet", "PRECISIONS", "NORM_STATS", "BF16_FLOAT32_LEVELS",
+    "BUNDLED_WEIGHTS",
 ]
 
 #: Accepted values of :attr:`CVPConfig.precision`.
@@ -43,6 +44,8 @@ def _work_dtype(t: torch.Tensor) -> torch.dtype:
 
 #: Coarsest pyramid levels kept in float32 when ``precision="bf16"`` (see CVPConfig).
 BF16_FLOAT32_LEVELS = 2
+#: The weights :meth:`CVPMVSNet.pretrained` loads (trained on synthetic scenes).
+BUNDLED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
 #: Accepted values of :attr:`CVPConfig.norm_stats`.
 NORM_STATS = ("running", "volume")
 
@@ -431,8 +434,7 @@ class CVPMVSNet(nn.Module):
         Keyword arguments override fields of the stored config (e.g. ``coarse_planes=96``,
         ``levels="auto"``, ``precision="bf16"``). Returns the network in eval mode.
         """
-        path = Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
-        net = cls.load(path)
+        net = cls.load(BUNDLED_WEIGHTS)
         if overrides:
             cfg = dataclasses.replace(net.config, **overrides)
             tuned = cls(cfg)

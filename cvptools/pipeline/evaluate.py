@@ -56,6 +56,7 @@ __all__ = [
     "CloudMetrics",
     "ObservationMask",
     "above_plane",
+    "depth_edge_mask",
     "depth_metrics",
     "evaluate_depth_dir",
     "evaluate_dtu",
@@ -116,6 +117,49 @@ def depth_metrics(est, gt, thresholds: Sequence[float] = DEPTH_THRESHOLDS, mask=
     for t in thresholds:
         out[f"within_{t:g}"] = float((err < t).sum() / n) if n else float("nan")
     return out
+
+
+def depth_edge_mask(gt, band: int = 4, jump: float = 10.0) -> np.ndarray:
+    """GT-valid pixels within ``band`` px of a depth discontinuity.
+
+    A pixel is on an edge when the valid GT depths of its ``(2 band + 1)^2`` window span more
+    than ``jump`` (scene units), or the window reaches an invalid pixel (a silhouette against
+    the void). Splitting :func:`depth_metrics` with this mask separates the errors of
+    coarse-to-fine methods at object boundaries (where the coarse level blends foreground and
+    background beyond the residual search range) from those on surfaces.
+
+    Args:
+        gt: ``(H, W)`` ground-truth depth (numpy or torch; 0 / non-finite = invalid).
+        band: half-width of the window (px), >= 0.
+        jump: depth range within a window that counts as a discontinuity (scene units), > 0.
+
+    Returns:
+        ``(H, W)`` bool numpy array (False at invalid pixels).
+
+    Example:
+        >>> edges = depth_edge_mask(gt, band=4, jump=10.0)
+        >>> on, off = depth_metrics(est, gt, mask=edges), depth_metrics(est, gt, mask=~edges)
+    """
+    g = torch.as_tensor(gt.detach().cpu().numpy() if isinstance(gt, torch.Tensor)
+                        else np.asarray(gt), dtype=torch.float64)
+    if g.dim() != 2:
+        raise ValueError(f"gt must be (H, W), got shape {tuple(g.shape)}")
+    if not (isinstance(band, int) and band >= 0):
+        raise ValueError(f"band must be an int >= 0, got {band!r}")
+    if not (math.isfinite(jump) and jump > 0):
+        raise ValueError(f"jump must be finite and > 0, got {jump!r}")
+    valid = torch.isfinite(g) & (g > 0)
+    k = 2 * band + 1
+    inf = torch.tensor(torch.inf, dtype=g.dtype)
+
+    def window_max(x: torch.Tensor) -> torch.Tensor:
+        return F.max_pool2d(x[None, None], k, stride=1, padding=band)[0, 0]
+
+    hi = window_max(torch.where(valid, g, -inf))
+    lo = -window_max(torch.where(valid, -g, -inf))
+    # max_pool2d pads with -inf: the image border is not an invalid neighbour.
+    hole = window_max((~valid).to(g.dtype)) > 0
+    return (valid & (((hi - lo) > jump) | hole)).numpy()
 
 
 def _gt_to_estimate_grid(gt: np.ndarray, est_shape: tuple[int, int], image_size, plan,

@@ -87,6 +87,11 @@ class TrainConfig:
             (and so of ``best.pt``'s choice) and of the exported ``model.pt``: ``"running"``
             (running averages, as released) or ``"volume"`` (each cost volume's own, see
             :attr:`cvptools.models.CVPConfig.norm_stats`). Training steps are unaffected.
+        init_weights: fresh runs only: start from these network weights instead of a random
+            initialisation (fine-tuning): a file written by :meth:`CVPMVSNet.save` (e.g. a
+            run's ``model.pt``), a training checkpoint, or ``"bundled"`` for the package's
+            synthetic-scene weights. The architecture must match; optimiser, schedule and
+            data order start fresh. Empty = random initialisation.
     """
 
     dataset: str = "synthetic"
@@ -125,6 +130,7 @@ class TrainConfig:
     max_val_samples: int = 0
     thresholds: tuple[float, ...] = field(default=(1.0, 2.0, 4.0))
     val_norm_stats: str = "running"
+    init_weights: str = ""
 
     def __post_init__(self) -> None:
         self.milestones = tuple(int(m) for m in self.milestones)
@@ -281,6 +287,9 @@ _HELP = {
     "max_val_samples": "cap on validation samples per epoch (0 = whole split)",
     "thresholds": "comma-separated validation thresholds in scene units, e.g. mm "
                   "(default 1,2,4)",
+    "init_weights": "fresh runs: start from these weights (a model.pt, a training checkpoint, "
+                    "or 'bundled' for the package's synthetic-scene weights) instead of a "
+                    "random initialisation",
     "val_norm_stats": "BatchNorm statistics of validation and of model.pt: running (running "
                       "averages, as released) or volume (each cost volume's own; default "
                       "running)",

@@ -291,6 +291,8 @@ class Trainer:
             self.last_val = self.extra.get("last_val")
             self.payload = None  # free memory
         else:
+            if cfg.init_weights:
+                self._load_init_weights(cfg.init_weights)
             torch.manual_seed(derive_seed(cfg.seed, 0x7A1))
         self.logger = MetricsLogger(self.out, cfg.thresholds, enabled=ctx.is_main,
                                     quiet=self.quiet)
@@ -298,6 +300,21 @@ class Trainer:
             self.logger.truncate(self.global_step, val_done=self.step == 0)
         elif ctx.is_main:
             cfg.save(self.out / "config.json")
+
+    def _load_init_weights(self, source: str) -> None:
+        """Copy network weights from ``source`` (see :attr:`TrainConfig.init_weights`)."""
+        from cvptools.models.cvp import BUNDLED_WEIGHTS
+
+        path = BUNDLED_WEIGHTS if source == "bundled" else Path(source)
+        src = CVPMVSNet.load(path)  # FileNotFoundError / ValueError naming the file
+        try:
+            self.net.load_state_dict(src.state_dict())
+        except RuntimeError:
+            raise ValueError(
+                f"init_weights {path}: its network (feature channels "
+                f"{list(src.config.feature_channels)}) does not match this run's "
+                f"({list(self.net.config.feature_channels)})"
+            ) from None
 
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum, _frame) -> None:

@@ -143,3 +143,27 @@ def test_depth_metrics_hand_example():
     assert m["within_4"] == pytest.approx(2 / 3)
     with pytest.raises(ValueError, match="must be equal"):
         depth_metrics(est, gt[:1])
+
+
+def test_depth_edge_mask_marks_the_band_around_steps_and_holes():
+    from cvptools.pipeline.evaluate import depth_edge_mask
+
+    gt = np.full((20, 30), 500.0)
+    gt[:, 15:] = 520.0  # a 20 mm step between columns 14 and 15
+    edges = depth_edge_mask(gt, band=3, jump=10.0)
+    cols = np.flatnonzero(edges.any(0))
+    assert cols.tolist() == list(range(12, 18))  # 3 px either side of the step
+    assert edges[:, 12:18].all()
+    # A smooth ramp of 1 mm/px spans 6 mm in a 7 px window: no edge; 12 mm with band 6.
+    ramp = 500.0 + np.arange(30.0)[None].repeat(20, 0)
+    assert not depth_edge_mask(ramp, band=3, jump=10.0).any()
+    assert depth_edge_mask(ramp, band=6, jump=10.0)[:, 10].all()
+    # An invalid hole marks its valid neighbours; the image border is not a hole.
+    flat = np.full((20, 30), 500.0)
+    flat[10, 10] = 0.0
+    m = depth_edge_mask(flat, band=2, jump=10.0)
+    assert m.sum() == 5 * 5 - 1 and not m[10, 10] and m[8, 8] and not m[7, 10]
+    with pytest.raises(ValueError, match="band"):
+        depth_edge_mask(flat, band=-1)
+    with pytest.raises(ValueError, match="jump"):
+        depth_edge_mask(flat, jump=0.0)

@@ -184,3 +184,27 @@ def test_val_norm_stats_selects_validation_and_export_statistics(tmp_path):
     assert tr_v.validate()["mae"] == pytest.approx(float(val_v["mae"]), rel=1e-6)
     with pytest.raises(ValueError, match="val_norm_stats"):
         tiny_cfg(val_norm_stats="batch")
+
+
+def test_init_weights_fine_tunes_from_a_saved_network(tmp_path):
+    """A fresh run with init_weights starts from the file's weights (a run's model.pt or the
+    bundled ones) instead of its seed's random initialisation; a missing file is named."""
+    first = Trainer(tiny_cfg(max_steps_per_epoch=2), tmp_path / "a", progress=False,
+                    quiet=True)
+    first.fit()
+    saved = CVPMVSNet.load(tmp_path / "a" / "model.pt").state_dict()
+    random_init = Trainer(tiny_cfg(), tmp_path / "r", progress=False, quiet=True)
+    random_init._setup()
+    tuned = Trainer(tiny_cfg(init_weights=str(tmp_path / "a" / "model.pt")), tmp_path / "b",
+                    progress=False, quiet=True)
+    tuned._setup()
+    assert not differing(tuned.net.state_dict(), saved)
+    assert differing(random_init.net.state_dict(), saved)
+    bundled = Trainer(tiny_cfg(init_weights="bundled"), tmp_path / "c", progress=False,
+                      quiet=True)
+    bundled._setup()
+    assert not differing(bundled.net.state_dict(), CVPMVSNet.pretrained().state_dict())
+    missing = Trainer(tiny_cfg(init_weights=str(tmp_path / "nope.pt")), tmp_path / "d",
+                      progress=False, quiet=True)
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        missing._setup()
