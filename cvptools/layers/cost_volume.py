@@ -43,6 +43,7 @@ def _variance_no_grad(
     ``grid_sample`` returns exact zeros and no volume-sized mask product is needed.
     """
     B, C, H, W = ref_features.shape
+    ref_features = ref_features.contiguous()  # once, not per block, whatever its layout
     N = srcs.batch_shape[1]
     M = depth_hypotheses.shape[1]
     d_all = _check_hypotheses(depth_hypotheses, B, H, W)  # (B, M, H, W), planes broadcast

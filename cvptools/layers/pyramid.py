@@ -122,12 +122,19 @@ class FeatureNet(nn.Module):
         self.layers = nn.Sequential(*layers)
         self.out_channels = int(channels[-1])
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """Features of ``(N, C, H, W)`` images: ``(N, F, H, W)``."""
+    def forward(
+        self, images: torch.Tensor, memory_format: torch.memory_format = torch.contiguous_format
+    ) -> torch.Tensor:
+        """Features of ``(N, C, H, W)`` images: ``(N, F, H, W)``.
+
+        ``memory_format`` is the layout of the result (``torch.channels_last`` saves the
+        inference path, which computes in that layout, a transposing copy when the caller
+        reads pixels' channels together, as the warping does).
+        """
         check_shape(images, "images", ("N", "C", "H", "W"))
         if self._can_run_fast():
-            return self._forward_fast(images)
-        return self.layers(images)
+            return self._forward_fast(images, memory_format)
+        return self.layers(images).contiguous(memory_format=memory_format)
 
     # ------------------------------------------------------------------ inference path
     def _can_run_fast(self) -> bool:
@@ -146,7 +153,7 @@ class FeatureNet(nn.Module):
                 return False
         return True
 
-    def _forward_fast(self, images: torch.Tensor) -> torch.Tensor:
+    def _forward_fast(self, images: torch.Tensor, out_format: torch.memory_format) -> torch.Tensor:
         N, _, H, W = images.shape
         dtype = fc.autocast_dtype(images)
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
@@ -165,8 +172,9 @@ class FeatureNet(nn.Module):
 
         budget = self.tile_pixels
         if budget is None or N * H * W <= budget:
-            return run(images).contiguous()
-        out = torch.empty(N, self.out_channels, H, W, dtype=dtype, device=images.device)
+            return run(images).contiguous(memory_format=out_format)
+        out = torch.empty(N, self.out_channels, H, W, dtype=dtype, device=images.device,
+                          memory_format=out_format)
         tile = fc.plan_tiles(H, W, 1, budget, len(params))
         if tile is None:  # whole images, as many per call as fit
             step = max(1, budget // (H * W))

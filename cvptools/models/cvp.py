@@ -218,7 +218,11 @@ class CVPMVSNet(nn.Module):
         """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``."""
         B, V = images.shape[:2]
         with self._autocast(images.device, low_precision):
-            f = self.feature_net(images.flatten(0, 1))
+            if isinstance(self.feature_net, FeatureNet) and not torch.is_grad_enabled():
+                # The warping samples channels_last features: no transposing copy back and forth.
+                f = self.feature_net(images.flatten(0, 1), memory_format=torch.channels_last)
+            else:
+                f = self.feature_net(images.flatten(0, 1))
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(self, cost: torch.Tensor, low_precision: bool = True) -> torch.Tensor:

@@ -300,3 +300,18 @@ def test_channel_stats_match_float64_var_mean(fmt, monkeypatch):
     assert mean.dtype == var.dtype == torch.float32
     torch.testing.assert_close(mean.double(), mean_t, rtol=1e-6, atol=0)
     torch.testing.assert_close(var.double(), var_t, rtol=1e-4, atol=0)
+
+
+def test_feature_net_returns_the_requested_memory_format():
+    torch.manual_seed(0)
+    net = FeatureNet().eval()
+    x = torch.rand(2, 3, 40, 52)
+    with torch.no_grad():
+        want = net(x)
+        for tile in (None, 600):  # untiled and tiled inference paths
+            net.tile_pixels = tile
+            got = net(x, memory_format=torch.channels_last)
+            assert got.is_contiguous(memory_format=torch.channels_last)
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    plain = net.train()(x, memory_format=torch.channels_last)  # autograd / training path
+    assert plain.is_contiguous(memory_format=torch.channels_last)

@@ -63,11 +63,11 @@ def test_inference_holds_one_source_view_of_features_at_a_time():
     made, alive = [], []
     inner = net.feature_net.forward
 
-    def spy(x):
+    def spy(x, **kwargs):
         assert x.shape[0] == 1, f"feature net ran on {x.shape[0]} images at once"
         # Earlier source-view features still alive (each level's first call is its reference).
         alive.append(sum(r() is not None for k, r in enumerate(made) if k % V))
-        f = inner(x)
+        f = inner(x, **kwargs)
         made.append(weakref.ref(f))
         return f
 
