@@ -34,6 +34,8 @@ def main() -> None:
     p.add_argument("--planes", type=int, default=96, help="coarse planes")
     p.add_argument("--levels", default="auto", help="pyramid levels or 'auto'")
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    p.add_argument("--upsampling", default=None, choices=("bicubic", "select"),
+                   help="CVPConfig.upsampling (default: the checkpoint's)")
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
     p.add_argument("--ref-view", type=int, default=0, help="reference view id in the rig")
     p.add_argument("--edge-band", type=int, default=4,
@@ -45,6 +47,8 @@ def main() -> None:
     w, h = (int(x) for x in args.size.split("x"))
     levels = args.levels if args.levels == "auto" else int(args.levels)
     overrides = dict(levels=levels, coarse_planes=args.planes, precision=args.precision)
+    if args.upsampling:
+        overrides["upsampling"] = args.upsampling
     if args.weights:
         net = CVPMVSNet.load(args.weights)
         import dataclasses

@@ -4,6 +4,7 @@ Example:
     >>> from cvptools.layers import FeatureNet, VarianceCostVolume, CostRegularization3D
 """
 
+from cvptools.layers.candidates import DepthCandidateSelection, select_depth_candidates
 from cvptools.layers.cost_volume import VarianceCostVolume, variance_cost_volume
 from cvptools.layers.hypotheses import (
     ResidualHypotheses,
@@ -26,6 +27,7 @@ __all__ = [
     "DEFAULT_FEATURE_CHANNELS",
     "ConvBnReLU3d",
     "CostRegularization3D",
+    "DepthCandidateSelection",
     "DepthRegression",
     "FeatureNet",
     "FeaturePyramid",
@@ -36,6 +38,7 @@ __all__ = [
     "image_pyramid",
     "plane_hypotheses",
     "residual_hypotheses",
+    "select_depth_candidates",
     "soft_argmax_depth",
     "upsample_depth",
     "variance_cost_volume",

@@ -59,3 +59,30 @@ def test_norm_stats_validated_and_round_trips():
     cfg = CVPConfig(norm_stats="volume")
     assert CVPConfig.from_dict(cfg.to_dict()) == cfg
     assert dataclasses.replace(cfg, norm_stats="running").norm_stats == "running"
+
+
+def test_upsampling_validated_and_round_trips():
+    with pytest.raises(ValueError, match="upsampling"):
+        CVPConfig(upsampling="nearest")
+    cfg = CVPConfig(upsampling="select")
+    assert CVPConfig.from_dict(cfg.to_dict()) == cfg
+    assert CVPConfig().upsampling == "bicubic"  # the paper's, unless asked
+
+
+def test_select_upsampling_runs_in_training_and_inference(net):
+    """The selection path of the network: autograd reaches the weights; eval runs."""
+    net = CVPMVSNet(dataclasses.replace(net.config, upsampling="select", norm_stats="running"))
+    torch.manual_seed(1)
+    B, V, H, W = 1, 3, 32, 40
+    images = torch.rand(B, V, 3, H, W)
+    K = torch.tensor([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]]).expand(B, V, 3, 3)
+    E = torch.eye(4).repeat(B, V, 1, 1)
+    E[:, 1, 0, 3], E[:, 2, 1, 3] = -2.0, 2.0
+    dmin, dmax = torch.tensor([50.0]), torch.tensor([150.0])
+    net.train()
+    out = net(images, K, E, dmin, dmax)
+    out.depth.mean().backward()
+    assert net.feature_net.layers[0].weight.grad is not None
+    net.eval()
+    with torch.no_grad():
+        assert torch.isfinite(net(images, K, E, dmin, dmax).depth).all()

@@ -1,0 +1,127 @@
+"""Discontinuity-aware upsampling (select_depth_candidates) against a brute-force reference."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from naive_reference import make_rig, naive_variance
+
+from cvptools.data.synthetic import TEST_SEEDS, make_scene
+from cvptools.geometry.camera import Camera
+from cvptools.layers import DepthCandidateSelection, select_depth_candidates, upsample_depth
+from cvptools.models import CVPMVSNet
+from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
+
+
+def _setup(seed=3):
+    cams = make_rig(seed, 3, [(8, 12)] * 3, batch=1)
+    if isinstance(cams, Camera):
+        cams = [cams[:, i] for i in range(3)]
+    ref, srcs = cams[0], Camera.stack(cams[1:], dim=1)
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.rand(1, 3, 4, 8, 12, generator=g, dtype=torch.float64)
+    coarse = torch.full((1, 4, 6), 10.0, dtype=torch.float64)
+    coarse[:, :, 3:] = 11.5  # a step between coarse columns 2 and 3
+    coarse += 0.05 * torch.rand(1, 4, 6, generator=g, dtype=torch.float64)
+    return ref, srcs, feats, coarse
+
+
+def _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, disc):
+    """Loops over fine pixels and candidates; the cost from naive_variance (two-pass)."""
+    _, h, w = coarse.shape
+    H, W = up.shape[-2:]
+    f = H // h
+    k = 2 * radius + 1
+    cands = [up[0]]
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            c = torch.empty(H, W, dtype=up.dtype)
+            for y in range(H):
+                for x in range(W):
+                    cy = min(max(y // f + dy, 0), h - 1)
+                    cx = min(max(x // f + dx, 0), w - 1)
+                    c[y, x] = coarse[0, cy, cx]
+            cands.append(c)
+    cands = torch.stack(cands)  # (1 + k^2, H, W)
+    srcs_l = [srcs.view(i) for i in range(srcs.batch_shape[1])]
+    cost = naive_variance(feats[0, 0], list(feats[0, 1:]), ref, srcs_l, 0, cands).mean(0)
+    pooled = torch.empty_like(cost)
+    r = box // 2
+    for y in range(H):
+        for x in range(W):
+            win = cost[:, max(0, y - r):y + r + 1, max(0, x - r):x + r + 1]
+            pooled[:, y, x] = win.mean((1, 2))
+    pooled[0] *= keep
+    out = up[0].clone()
+    for y in range(H):
+        for x in range(W):
+            ys = [min(max(y // f + d, 0), h - 1) for d in range(-radius, radius + 1)]
+            xs = [min(max(x // f + d, 0), w - 1) for d in range(-radius, radius + 1)]
+            nb = coarse[0][ys][:, xs]
+            if nb.max() - nb.min() > disc * span[0, y, x]:
+                out[y, x] = cands[int(pooled[:, y, x].argmin()), y, x]
+    assert k * k + 1 == cands.shape[0]
+    return out[None]
+
+
+@pytest.mark.parametrize("radius,box,keep", [(1, 1, 1.0), (2, 3, 0.8)])
+def test_selection_matches_brute_force(radius, box, keep):
+    ref, srcs, feats, coarse = _setup()
+    up = upsample_depth(coarse)
+    span = torch.full_like(up, 1.0)
+    got = select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:], ref, srcs, span,
+                                  radius, box, keep, 0.5)
+    want = _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, 0.5)
+    assert (got != up).any()  # something was re-chosen
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    # Module form, lazily given source views: the same.
+    mod = DepthCandidateSelection(radius, box, keep, 0.5)
+    again = mod(up, coarse, feats[:, 0], list(feats[0, 1:, None].unbind(0)), ref, srcs, span)
+    torch.testing.assert_close(again, got, rtol=0, atol=0)
+
+
+def test_smooth_coarse_depth_is_left_alone():
+    ref, srcs, feats, _ = _setup()
+    coarse = 10 + 0.01 * torch.rand(1, 4, 6, dtype=torch.float64)
+    up = upsample_depth(coarse)
+    got = select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:], ref, srcs,
+                                  torch.full_like(up, 1.0))
+    assert got is up
+
+
+def test_arguments_are_checked():
+    ref, srcs, feats, coarse = _setup()
+    up = upsample_depth(coarse)
+    span = torch.ones_like(up)
+    args = (up, coarse, feats[:, 0], feats[:, 1:], ref, srcs)
+    with pytest.raises(ValueError, match="multiple"):
+        select_depth_candidates(up[:, :, :-1], coarse, feats[:, 0], feats[:, 1:], ref, srcs,
+                                span[:, :, :-1])
+    with pytest.raises(ValueError, match="span"):
+        select_depth_candidates(*args, span[:, :-1])
+    for kw, match in (({"radius": 0}, "radius"), ({"box": 2}, "box"),
+                      ({"keep_weight": 0.0}, "keep_weight"), ({"discontinuity": -1.0},
+                                                                "discontinuity")):
+        with pytest.raises(ValueError, match=match):
+            select_depth_candidates(*args, span, **kw)
+
+
+def test_selection_mends_boundaries_of_a_held_out_scene():
+    """The bundled network on a held-out synthetic scene (160x128, 5 views): the selection
+    lowers the error at depth discontinuities and does not raise it on surfaces."""
+    scene = make_scene(TEST_SEEDS[4], width=160, height=128, num_views=5, point_spacing=None)
+    ids = [0, *[s for s, _ in scene.pairs[0]][:4]]
+    args = (scene.images[ids][None], scene.intrinsics[ids][None].float(),
+            scene.extrinsics[ids][None].float(), scene.depth_min[:1].float(),
+            scene.depth_max[:1].float())
+    gt = scene.depths[0]
+    edges = depth_edge_mask(gt, band=2, jump=10.0)
+    res = {}
+    for mode in ("bicubic", "select"):
+        net = CVPMVSNet.pretrained(upsampling=mode, levels=3)
+        with torch.inference_mode():
+            d = net(*args).depth[0]
+        res[mode] = (depth_metrics(d, gt, mask=edges)["mae"],
+                     depth_metrics(d, gt, mask=~edges)["mae"])
+    assert res["select"][0] < 0.9 * res["bicubic"][0], res
+    assert res["select"][1] < 1.05 * res["bicubic"][1], res
