@@ -36,7 +36,7 @@ def select_depth_candidates(
     radius: int = 2,
     box: int = 3,
     keep_weight: float = 0.8,
-    discontinuity: float = 0.5,
+    discontinuity: float = 1.0,
 ) -> torch.Tensor:
     """Replace the upsampled depth at coarse depth discontinuities by the best-matching candidate.
 
@@ -123,11 +123,11 @@ class DepthCandidateSelection(nn.Module):
         radius: coarse neighbourhood radius (2: 25 neighbours).
         box: cost averaging window (3).
         keep_weight: factor on the upsampled depth's cost (0.8).
-        discontinuity: spread threshold in units of the search span (0.5).
+        discontinuity: spread threshold in units of the search span (1.0).
     """
 
     def __init__(self, radius: int = 2, box: int = 3, keep_weight: float = 0.8,
-                 discontinuity: float = 0.5) -> None:
+                 discontinuity: float = 1.0) -> None:
         super().__init__()
         self.radius, self.box = radius, box
         self.keep_weight, self.discontinuity = keep_weight, discontinuity

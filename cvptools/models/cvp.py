@@ -86,8 +86,9 @@ class CVPConfig:
             the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
             against the foreground fattening at object boundaries that no residual search can
             undo). ``"select"`` keeps a level's features of all views at once (memory grows
-            with V by ``V F H W`` floats) and costs ~1 s per 640x480 view on 2 cores; on 10
-            held-out synthetic scenes it cuts the mean depth error by a fifth or more.
+            with V by ``V F H W`` floats) and costs ~1.5 s per 640x480 view on 2 cores; on 10
+            held-out synthetic scenes at 640x480 it cuts the mean depth error by a quarter
+            (3.61 -> 2.75 mm with the bundled weights).
         legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
             reproducing the released implementation's numerics (``True`` = all switches,
             a dict as written by :meth:`to_dict` is accepted).
