@@ -319,6 +319,22 @@ def run_case(case, precision, args, src=None, mode="time") -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _pool(runs: list[dict]) -> dict:
+    """One result from several workers of the same case: times pooled, peak RSS the max."""
+    if len(runs) == 1 or any("error" in r for r in runs):
+        return next((r for r in runs if "error" in r), runs[0])
+    out = dict(runs[-1])
+    out["times"] = [t for r in runs for t in r["times"]]
+    out["median_s"] = statistics.median(out["times"])
+    out["cpu_s"] = statistics.median(r["cpu_s"] for r in runs)
+    out["peak_rss_gib"] = max(r["peak_rss_gib"] for r in runs)
+    out["stack_gflops"] = statistics.median(r["stack_gflops"] for r in runs)
+    out["gflops"] = out["flops"]["total"] / out["median_s"] / 1e9
+    out["fraction_of_stack"] = out["gflops"] / out["stack_gflops"]
+    out["rounds"] = len(runs)
+    return out
+
+
 def _fmt_row(r, base=None) -> str:
     if "error" in r:
         return f"| {r['case']} | {r['precision']} | failed: {r['error']} |"
@@ -399,6 +415,11 @@ def main(argv=None) -> int:
     p.add_argument("--compare-to", metavar="DIR", default=None,
                    help="another source tree holding cvptools/ (e.g. an export of git HEAD): "
                         "each case also runs with it, and speed / memory ratios are printed")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="with --compare-to: alternate the two trees this many times per case "
+                        "(a fresh worker of --repeats forwards each); times are pooled. The "
+                        "host's speed drifts over minutes, so alternating is what makes the "
+                        "ratio fair")
     p.add_argument("--no-accuracy", action="store_true",
                    help="skip the bf16-vs-fp32 depth comparison (a separate process with "
                         "calibrated random weights: one fp32 and one bf16 forward)")
@@ -418,6 +439,8 @@ def main(argv=None) -> int:
         p.error(f"unknown cases {unknown}; choose from {list(CASES)}")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
+    if args.rounds < 1:
+        p.error("--rounds must be >= 1")
     precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]
     header = ("| case | precision | time s | CPU s | peak RSS GiB | GFLOP | GFLOP/s "
               "| stack GFLOP/s | of stack | vs released (time / RSS) |")
@@ -432,8 +455,12 @@ def main(argv=None) -> int:
     results, bases = [], []
     for case in cases:
         for prec in precisions:
-            base = run_case(case, prec, args, args.compare_to) if args.compare_to else None
-            r = run_case(case, prec, args)
+            if args.compare_to:
+                pairs = [(run_case(case, prec, args, args.compare_to), run_case(case, prec, args))
+                         for _ in range(max(1, args.rounds))]
+                base, r = _pool([b for b, _ in pairs]), _pool([o for _, o in pairs])
+            else:
+                base, r = None, run_case(case, prec, args)
             if prec == "bf16" and not args.no_accuracy and "error" not in r:
                 acc = run_case(case, prec, args, mode="accuracy")
                 r.update({k: v for k, v in acc.items() if k.startswith(("bf16", "spacing"))})
