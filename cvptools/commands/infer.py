@@ -42,6 +42,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                         "the checkpoint's own with legacy numerics)")
     g.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                    help="arithmetic of the convolutions (geometry stays float32; default fp32)")
+    g.add_argument("--upsampling", choices=("bicubic", "select"), default=None,
+                   help="how finer levels start: bicubic (the paper) or select (best-matching "
+                        "coarse neighbour at depth discontinuities); default: the checkpoint's "
+                        "(select for the bundled weights)")
     g.add_argument("--device", default="auto",
                    help="auto (CUDA when available), cpu, cuda or cuda:N (default auto)")
 
@@ -78,7 +82,7 @@ def model_from_args(args):
     rank, world, local = distributed_env()
     device = resolve_device(args.device, local)
     model = load_model(args.weights, args.legacy, args.levels, args.planes, args.precision,
-                       device)
+                       device, upsampling=getattr(args, "upsampling", None))
     return model, device, rank, world
 
 

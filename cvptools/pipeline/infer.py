@@ -159,6 +159,7 @@ def load_model(
     planes: int | None = None,
     precision: str = "fp32",
     device: torch.device | str = "cpu",
+    upsampling: str | None = None,
 ) -> CVPMVSNet:
     """The network for inference, in eval mode on ``device``.
 
@@ -174,6 +175,8 @@ def load_model(
             for released checkpoints).
         precision: ``"fp32"`` or ``"bf16"``.
         device: where the network runs.
+        upsampling: :attr:`CVPConfig.upsampling` (``"bicubic"``, the paper's, or
+            ``"select"``); None keeps the checkpoint's (``"select"`` for the bundled weights).
 
     Raises:
         FileNotFoundError: the checkpoint (or the bundled weights) is missing.
@@ -189,6 +192,8 @@ def load_model(
     overrides: dict = {"levels": levels, "precision": precision}
     if planes is not None:
         overrides["coarse_planes"] = int(planes)
+    if upsampling is not None:
+        overrides["upsampling"] = upsampling
     CVPConfig(**overrides)  # validate the overrides before touching any file
     if weights is None:
         if legacy:

@@ -277,3 +277,12 @@ def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_p
     assert r6.computed == [] and r6.timing is None and r6.timing_source == "unknown"
     assert _timing(tmp_path) is None
     assert "plan" in json.loads(meta_path.read_text())  # the settings are still written
+
+
+def test_load_model_upsampling_override():
+    """The bundled weights select at discontinuities unless asked for the paper's bicubic;
+    a bad value names the field before any file is read."""
+    assert load_model(None).config.upsampling == "select"
+    assert load_model(None, upsampling="bicubic").config.upsampling == "bicubic"
+    with pytest.raises(ValueError, match="upsampling"):
+        load_model("/nonexistent.pt", upsampling="nearest")
