@@ -18,11 +18,10 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
-from kornia.geometry.conversions import convert_points_to_homogeneous
 
 from cvptools._validation import check_batch, check_same_device, check_shape, check_tensor
 from cvptools.geometry.camera import DEPTH_EPS, Camera
-from cvptools.geometry.warping import relative_projection
+from cvptools.geometry.warping import _reference_rays
 
 __all__ = [
     "EpipolarGeometry",
@@ -82,10 +81,7 @@ def epipolar_geometry(depth: torch.Tensor, ref: Camera, src: Camera) -> Epipolar
     """
     check_tensor(depth, "depth")
     _check_depth(depth, ref)
-    A, b = relative_projection(ref, src)
-    A, b = A.to(depth.dtype), b.to(depth.dtype)
-    grid = convert_points_to_homogeneous(ref.pixel_grid().to(depth.dtype))
-    a = torch.einsum("bij,hwj->bhwi", A, grid)  # (B, H, W, 3)
+    a, b = _reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
     bb = b[:, None, None, :]
     good_depth = torch.isfinite(depth) & (depth > 0)
     d = torch.where(good_depth, depth, torch.ones_like(depth))

@@ -113,17 +113,36 @@ def project_reference_rays(
     H, W = ref.image_size
     check_same_device(("ref", ref.intrinsics), ("depth_hypotheses", depth_hypotheses))
     d = _check_hypotheses(depth_hypotheses, B, H, W)
+    rays, b = _reference_rays(ref, src, d.dtype)
+    pix, front = _project_rays(d, rays, b)
+    pix = torch.where(front.unsqueeze(-1), pix, torch.full_like(pix, -1e4))
+    return pix, front
+
+
+def _reference_rays(ref: Camera, src: Camera, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
+    """``(A p, b)``: ``(B, H, W, 3)`` per reference pixel ``p`` and ``(B, 3)`` (module doc)."""
     A, b = relative_projection(ref, src)
-    A, b = A.to(d.dtype), b.to(d.dtype)
-    grid = convert_points_to_homogeneous(ref.pixel_grid().to(d.dtype))  # (H, W, 3)
-    rays = torch.einsum("bij,hwj->bhwi", A, grid)  # (B, H, W, 3)
-    x = d.unsqueeze(-1) * rays.unsqueeze(1) + b[:, None, None, None, :]  # (B, M, H, W, 3)
+    A, b = A.to(dtype), b.to(dtype)
+    grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
+    return torch.einsum("bij,hwj->bhwi", A, grid), b
+
+
+def _project_rays(
+    depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Source pixels ``(B, M, h, w, 2)`` and in-front mask of depths ``(B, M, h, w)`` along
+    ``rays`` ``(B, h, w, 3)``; pixels of points behind the source camera are finite garbage."""
+    x = depth.unsqueeze(-1) * rays.unsqueeze(1) + b[:, None, None, None, :]  # (B, M, h, w, 3)
     z = x[..., 2]
     front = z > DEPTH_EPS
     z_safe = torch.where(front, z, torch.ones_like(z))
-    pix = x[..., :2] / z_safe.unsqueeze(-1)
-    pix = torch.where(front.unsqueeze(-1), pix, torch.full_like(pix, -1e4))
-    return pix, front
+    return x[..., :2] / z_safe.unsqueeze(-1), front
+
+
+def _inside_source(pix: torch.Tensor, front: torch.Tensor, Hs: int, Ws: int) -> torch.Tensor:
+    """Valid samples: in front of the source camera and inside ``[0, Ws-1] x [0, Hs-1]``."""
+    u, v = pix[..., 0], pix[..., 1]
+    return front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
 
 
 def warp_to_reference(
@@ -158,8 +177,7 @@ def warp_to_reference(
     Hs, Ws = src.image_size
     pix, front = project_reference_rays(ref, src, depth_hypotheses)
     M = pix.shape[1]
-    u, v = pix[..., 0], pix[..., 1]
-    valid = front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+    valid = _inside_source(pix, front, Hs, Ws)
     norm = normalize_pixel_coordinates(pix, Hs, Ws).to(src_features.dtype)
     sampled = F.grid_sample(
         src_features,

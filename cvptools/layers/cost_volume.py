@@ -6,12 +6,18 @@ from collections.abc import Iterable, Iterator
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import convert_points_to_homogeneous
+from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 from cvptools._validation import check_batch, check_shape
-from cvptools.geometry.camera import DEPTH_EPS, Camera
-from cvptools.geometry.warping import _check_hypotheses, relative_projection, warp_to_reference
+from cvptools.geometry.camera import Camera
+from cvptools.geometry.warping import (
+    _check_hypotheses,
+    _inside_source,
+    _project_rays,
+    _reference_rays,
+    warp_to_reference,
+)
 
 __all__ = ["variance_cost_volume", "VarianceCostVolume", "WARP_CHUNK_SAMPLES"]
 
@@ -52,7 +58,6 @@ def _variance_no_grad(
     out = torch.empty_like(total)
     count = torch.empty(B, 1, M, H, W, dtype=dtype, device=ref_features.device)
     rows = _rows_per_block(B, M, H, W)
-    grid = convert_points_to_homogeneous(ref.pixel_grid().to(d_all.dtype))  # (H, W, 3)
     i = -1
     for feat in src_features:
         i += 1
@@ -61,29 +66,16 @@ def _variance_no_grad(
         feat = feat.contiguous(memory_format=torch.channels_last)
         src = srcs.view(i)
         Hs, Ws = src.image_size
-        A, b = relative_projection(ref, src)
-        A, b = A.to(d_all.dtype), b.to(d_all.dtype)
-        rays = torch.einsum("bij,hwj->bhwi", A, grid)  # (B, H, W, 3), as project_reference_rays
-        # normalize_pixel_coordinates' arithmetic (bit-identical); a singleton axis maps to 0.
-        scale = torch.tensor([2.0 / (Ws - 1.0) if Ws > 1 else 1.0,
-                              2.0 / (Hs - 1.0) if Hs > 1 else 1.0], dtype=d_all.dtype,
-                             device=d_all.device)
-        offset = torch.tensor([-1.0 if Ws > 1 else 0.0, -1.0 if Hs > 1 else 0.0],
-                              dtype=d_all.dtype, device=d_all.device)
+        rays, b = _reference_rays(ref, src, d_all.dtype)
         far_outside = Ws > 1 and Hs > 1  # else every grid point samples the one row/column
         for r0 in range(0, H, rows):
             r1 = min(H, r0 + rows)
-            x = d_all[:, :, r0:r1].unsqueeze(-1) * rays[:, None, r0:r1] + b[:, None, None, None]
-            z = x[..., 2]
-            front = z > DEPTH_EPS
-            pix = x[..., :2] / torch.where(front, z, torch.ones_like(z)).unsqueeze(-1)
-            del x, z
-            u, v = pix[..., 0], pix[..., 1]
-            valid = front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
-            norm = (scale * pix + offset).to(feat.dtype)
+            pix, front = _project_rays(d_all[:, :, r0:r1], rays[:, r0:r1], b)
+            valid = _inside_source(pix, front, Hs, Ws)
+            norm = normalize_pixel_coordinates(pix, Hs, Ws).to(feat.dtype)
             if far_outside:
                 norm.masked_fill_(~valid.unsqueeze(-1), _OUTSIDE)
-            del pix, u, v, front
+            del pix, front
             warped = F.grid_sample(
                 feat, norm.reshape(B, -1, W, 2), mode="bilinear", padding_mode="zeros",
                 align_corners=True,

@@ -8,7 +8,7 @@ from torch import nn
 from cvptools._validation import check_shape
 from cvptools.layers import _fastconv as fc
 
-__all__ = ["ConvBnReLU3d", "CostRegularization3D"]
+__all__ = ["ConvBnReLU3d", "CostRegularization3D", "per_sample_batch_stats"]
 
 
 #: Voxels per block in :func:`_channel_stats` (cache-sized).
@@ -36,6 +36,35 @@ def _channel_stats(y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     m = s1 / n
     var = (s2 / n - m * m).clamp_min(0)
     return (m + c).to(y.dtype), var.to(y.dtype)
+
+
+def per_sample_batch_stats(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``module`` applied to each sample of ``x`` with its BatchNorm layers normalising by that
+    sample's own statistics (training-mode BatchNorm with momentum 0: running averages
+    neither used nor changed). Only the BatchNorm layers switch mode, and their mode, momentum
+    and batch counters are restored afterwards.
+
+    Args:
+        module: any module whose BatchNorm layers should use per-sample statistics.
+        x: ``(B, ...)`` input; ``module`` sees ``(1, ...)`` slices.
+
+    Returns:
+        The per-sample outputs concatenated along dim 0.
+    """
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.training, m.momentum, None if m.num_batches_tracked is None
+              else m.num_batches_tracked.clone()) for m in norms]
+    try:
+        for m in norms:
+            m.train()
+            m.momentum = 0.0
+        return torch.cat([module(c.unsqueeze(0)) for c in x])
+    finally:
+        for m, (training, momentum, tracked) in zip(norms, saved):
+            m.train(training)
+            m.momentum = momentum
+            if tracked is not None:
+                m.num_batches_tracked.copy_(tracked)
 
 
 class ConvBnReLU3d(nn.Sequential):
@@ -113,8 +142,7 @@ class CostRegularization3D(nn.Module):
         self.prob0 = nn.Conv3d(b1, 1, 3, padding=1)
         self.in_channels = in_channels
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:
-        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``."""
+    def _check_cost(self, cost: torch.Tensor) -> None:
         check_shape(cost, "cost", ("B", self.in_channels, "M", "H", "W"))
         M, H, W = cost.shape[-3:]
         if M % 2 or H % 2 or W % 2:
@@ -122,6 +150,10 @@ class CostRegularization3D(nn.Module):
                 f"cost volume needs even hypotheses, height and width for the stride-2 stage, "
                 f"got M={M}, H={H}, W={W}"
             )
+
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``."""
+        self._check_cost(cost)
         if self._can_run_fast():
             return self._forward_fast(cost)
         c0 = self.conv0a(self.conv0(cost))
@@ -153,25 +185,42 @@ class CostRegularization3D(nn.Module):
             for _, b in self._blocks()
         )
 
-    def _folded(self, dtype: torch.dtype, fmt: torch.memory_format) -> dict:
-        """Per layer ``(weight, bias)`` with BatchNorm folded in, as plain convs where possible."""
-        p = {}
+    def _layers(self) -> list[tuple]:
+        """Per block ``(name, weight, bias, stride, transposed, bn)``, stride-1 transposed
+        convs rewritten as convs (the flipped, transposed kernel)."""
+        out = []
         for name, (conv, bn, _) in self._blocks():
-            w = conv.weight
-            if isinstance(conv, nn.ConvTranspose3d) and conv.stride == (1, 1, 1):
-                # A stride-1 transposed conv is a conv with the flipped, transposed kernel.
-                w = w.transpose(0, 1).flip(2, 3, 4)
-                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=0)
-            elif isinstance(conv, nn.ConvTranspose3d):
-                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=1)
-            else:
-                w, b = fc.fold_batchnorm(w, conv.bias, bn, out_dim=0)
-            p[name] = (w.to(dtype).contiguous(memory_format=fmt), b.to(dtype))
-        p["prob0"] = (
-            self.prob0.weight.to(dtype).contiguous(memory_format=fmt),
-            None if self.prob0.bias is None else self.prob0.bias.to(dtype),
-        )
+            w, transposed = conv.weight, isinstance(conv, nn.ConvTranspose3d)
+            if transposed and conv.stride == (1, 1, 1):
+                w, transposed = w.transpose(0, 1).flip(2, 3, 4), False
+            out.append((name, w, conv.bias, conv.stride[0], transposed, bn))
+        return out
+
+    def _prob0(self, dtype: torch.dtype, fmt: torch.memory_format) -> tuple:
+        return (self.prob0.weight.to(dtype).contiguous(memory_format=fmt),
+                None if self.prob0.bias is None else self.prob0.bias.to(dtype))
+
+    def _folded(self, dtype: torch.dtype, fmt: torch.memory_format) -> dict:
+        """Per block ``(weight, bias, stride, transposed)`` with BatchNorm folded in."""
+        p = {}
+        for name, w, bias, stride, transposed, bn in self._layers():
+            w, b = fc.fold_batchnorm(w, bias, bn, out_dim=1 if transposed else 0)
+            p[name] = (w.to(dtype).contiguous(memory_format=fmt), b.to(dtype), stride, transposed)
+        p["prob0"] = self._prob0(dtype, fmt)
         return p
+
+    @staticmethod
+    def _wire(block, inputs: list[torch.Tensor], prob0: tuple) -> torch.Tensor:
+        """The network's wiring around ``block(name, y)``: logits of ``inputs.pop()`` (taken
+        from the list so it is freed after conv0)."""
+        c0 = block("conv0a", block("conv0", inputs.pop()))
+        c2 = block("conv2a", block("conv2", block("conv1", c0)))
+        y = block("conv4a", block("conv4", block("conv3", c2)))
+        y = block("conv5", y).add_(c2)
+        del c2
+        y = block("conv6", y).add_(c0)
+        del c0
+        return fc.conv(y, *prob0)[:, 0]
 
     def forward_volume_stats(self, cost: torch.Tensor) -> torch.Tensor:
         """Inference logits with every BatchNorm using each sample's own statistics.
@@ -179,12 +228,12 @@ class CostRegularization3D(nn.Module):
         Each BatchNorm normalises with the mean and biased variance of its input over
         ``(M, H, W)`` of one sample, as a training-mode BatchNorm does for a batch of one
         (running averages neither used nor updated): the ``norm_stats="volume"`` mode of
-        :class:`~cvptools.models.CVPConfig`. Autograd off and eval mode (or
-        ``fast_inference`` False, or any module not the released structure) run the plain
-        modules this way; otherwise each conv is a oneDNN primitive in ``channels_last_3d``
-        layout followed by one in-place affine + ReLU from the volume's statistics (float32
-        statistics under bf16 autocast). Statistics need the whole volume, so there is no
-        tiling: memory is that of the untiled network.
+        :class:`~cvptools.models.CVPConfig`. With autograd on, in training mode, with
+        ``fast_inference`` False or a changed structure, the plain modules run so
+        (:func:`per_sample_batch_stats`); otherwise each conv is a oneDNN primitive in
+        ``channels_last_3d`` layout followed by one in-place affine + ReLU from the volume's
+        statistics (float32 statistics under bf16 autocast). Statistics need the whole
+        volume, so there is no tiling: memory is that of the untiled network.
 
         Args:
             cost: ``(B, C, M, H, W)`` with even ``M``, ``H``, ``W``.
@@ -192,56 +241,22 @@ class CostRegularization3D(nn.Module):
         Returns:
             ``(B, M, H, W)`` logits (the autocast dtype, or ``cost``'s).
         """
-        check_shape(cost, "cost", ("B", self.in_channels, "M", "H", "W"))
-        M, H, W = cost.shape[-3:]
-        if M % 2 or H % 2 or W % 2:
-            raise ValueError(
-                f"cost volume needs even hypotheses, height and width for the stride-2 stage, "
-                f"got M={M}, H={H}, W={W}"
-            )
+        self._check_cost(cost)
         if not self._can_run_fast():
-            return self._forward_batch_stats(cost)
+            return per_sample_batch_stats(self, cost)
         dtype = fc.autocast_dtype(cost)
         fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
-        p = self._unfolded(dtype, fmt)
+        # A conv bias before a batch-statistics BatchNorm cancels: weights only.
+        p = {name: (w.to(dtype).contiguous(memory_format=fmt), stride, transposed, bn)
+             for name, w, _, stride, transposed, bn in self._layers()}
+        p["prob0"] = self._prob0(dtype, fmt)
         return torch.cat([
             self._run_volume_stats(p, [c.unsqueeze(0).to(dtype).contiguous(memory_format=fmt)])
             for c in cost
         ])
 
-    def _forward_batch_stats(self, cost: torch.Tensor) -> torch.Tensor:
-        """The plain modules, one sample at a time, BatchNorm on that sample's statistics."""
-        norms = [m for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-        saved = [(m.training, m.momentum, None if m.num_batches_tracked is None
-                  else m.num_batches_tracked.clone()) for m in norms]
-        try:
-            for m in norms:
-                m.train()
-                m.momentum = 0.0  # batch statistics; running averages unchanged
-            return torch.cat([self(c.unsqueeze(0)) for c in cost])
-        finally:
-            for m, (training, momentum, tracked) in zip(norms, saved):
-                m.train(training)
-                m.momentum = momentum
-                if tracked is not None:
-                    m.num_batches_tracked.copy_(tracked)
-
-    def _unfolded(self, dtype: torch.dtype, fmt: torch.memory_format) -> dict:
-        """Per layer ``(weight, stride, transposed, bn)``; stride-1 transposed convs as convs."""
-        p = {}
-        for name, (conv, bn, _) in self._blocks():
-            w, transposed = conv.weight, isinstance(conv, nn.ConvTranspose3d)
-            if transposed and conv.stride == (1, 1, 1):
-                w, transposed = w.transpose(0, 1).flip(2, 3, 4), False
-            p[name] = (w.to(dtype).contiguous(memory_format=fmt), conv.stride[0], transposed, bn)
-        p["prob0"] = (
-            self.prob0.weight.to(dtype).contiguous(memory_format=fmt),
-            None if self.prob0.bias is None else self.prob0.bias.to(dtype),
-        )
-        return p
-
-    @staticmethod
-    def _run_volume_stats(p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
+    @classmethod
+    def _run_volume_stats(cls, p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
         def block(name: str, y: torch.Tensor) -> torch.Tensor:
             w, stride, transposed, bn = p[name]
             if transposed:
@@ -261,32 +276,18 @@ class CostRegularization3D(nn.Module):
             z = z.mul_(scale.view(shape)).add_(shift.view(shape)).relu_()
             return z if z.dtype == y.dtype else z.to(y.dtype)
 
-        c0 = block("conv0a", block("conv0", inputs.pop()))
-        c2 = block("conv2a", block("conv2", block("conv1", c0)))
-        y = block("conv4a", block("conv4", block("conv3", c2)))
-        y = block("conv5", y).add_(c2)
-        del c2
-        y = block("conv6", y).add_(c0)
-        del c0
-        return fc.conv(y, *p["prob0"])[:, 0]
+        return cls._wire(block, inputs, p["prob0"])
 
-    @staticmethod
-    def _run_fast(p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
-        """Logits of ``inputs.pop()`` (taken from the list so it is freed after conv0)."""
+    @classmethod
+    def _run_fast(cls, p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
+        def block(name: str, y: torch.Tensor) -> torch.Tensor:
+            w, b, stride, transposed = p[name]
+            if transposed:
+                return fc.conv_transpose3d(y, w, b, stride=stride, padding=1,
+                                           output_padding=stride - 1, act="relu")
+            return fc.conv(y, w, b, stride=stride, act="relu")
 
-        def block(name: str, y: torch.Tensor, stride: int = 1) -> torch.Tensor:
-            return fc.conv(y, *p[name], stride=stride, act="relu")
-
-        c0 = block("conv0", inputs.pop())
-        c0 = block("conv0a", c0)
-        c2 = block("conv2a", block("conv2", block("conv1", c0, stride=2)))
-        y = block("conv4a", block("conv4", block("conv3", c2)))
-        y = block("conv5", y).add_(c2)
-        del c2
-        y = fc.conv_transpose3d(y, *p["conv6"], stride=2, padding=1, output_padding=1,
-                                act="relu").add_(c0)
-        del c0
-        return fc.conv(y, *p["prob0"])[:, 0]
+        return cls._wire(block, inputs, p["prob0"])
 
     def _forward_fast(self, cost: torch.Tensor) -> torch.Tensor:
         dtype = fc.autocast_dtype(cost)

@@ -26,7 +26,7 @@ from cvptools.layers.cost_volume import variance_cost_volume
 from cvptools.layers.hypotheses import ResidualHypotheses, plane_hypotheses, upsample_depth
 from cvptools.layers.pyramid import DEFAULT_FEATURE_CHANNELS, FeatureNet, image_pyramid
 from cvptools.layers.regression import soft_argmax_depth
-from cvptools.layers.regularization import CostRegularization3D
+from cvptools.layers.regularization import CostRegularization3D, per_sample_batch_stats
 
 if TYPE_CHECKING:
     from cvptools.models.legacy import LegacyOptions
@@ -250,10 +250,12 @@ class CVPMVSNet(nn.Module):
         self, cost: torch.Tensor, low_precision: bool = True
     ) -> torch.Tensor:
         """Eval-mode regularisation with each sample's own BatchNorm statistics."""
-        if isinstance(self.regularizer, CostRegularization3D):  # its fast inference path
-            with self._autocast(cost.device, low_precision):
+        with self._autocast(cost.device, low_precision):
+            if isinstance(self.regularizer, CostRegularization3D):  # its fast inference path
                 logits = self.regularizer.forward_volume_stats(cost)
-            return logits.to(_work_dtype(cost))
+            else:
+                logits = per_sample_batch_stats(self.regularizer, cost)
+        return logits.to(_work_dtype(cost))
         norms = [m for m in self.regularizer.modules()
                  if isinstance(m, nn.modules.batchnorm._BatchNorm)]
         saved = [(m.momentum, m.num_batches_tracked.clone()
