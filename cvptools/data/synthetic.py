@@ -46,7 +46,7 @@ from cvptools.data._raycast import (
     render_views,
     surface_attributes,
 )
-from cvptools.geometry.camera import Camera, scale_intrinsics
+from cvptools.geometry.camera import Camera, look_at, scale_intrinsics
 
 __all__ = [
     "SyntheticScene",
@@ -372,19 +372,13 @@ def _build_world(seed: int, device=None, textures: bool = True) -> _World:
 
 # ------------------------------------------------------------------------------------ rig
 def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-    """World-to-camera ``(4, 4)`` of a camera at ``position`` looking at ``target`` (z up)."""
-    z = target - position
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    """World-to-camera ``(4, 4)`` of a camera at ``position`` looking at ``target`` (z up),
+    rolled by ``roll`` radians about its optical axis."""
+    E = look_at(_t64(position), _t64(target), _t64(np.array([0.0, 0.0, -1.0]))).numpy()
     c, s = math.cos(roll), math.sin(roll)
-    x, y = c * x + s * y, -s * x + c * y
-    R = np.stack([x, y, z])
-    E = np.eye(4)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ position
-    return E
+    roll_3 = np.eye(4)
+    roll_3[:2, :2] = [[c, s], [-s, c]]
+    return roll_3 @ E
 
 
 def _rig_layout(num_views: int) -> list[tuple[float, float]]:

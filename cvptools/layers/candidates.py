@@ -13,16 +13,18 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
-from cvptools.layers.cost_volume import variance_cost_volume
+from cvptools.geometry.warping import _inside_source, _project_rays, _reference_rays
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
 
-#: Candidates scored per cost-volume call (bounds the temporary ``(B, C, k, H, W)`` volume).
-CANDIDATES_PER_CALL = 4
+#: Scoring works on chunks of about this many ``(candidate, pixel)`` samples (bounds the
+#: temporary ``(B, C, K, P)`` warped features; small enough to stay in the CPU cache).
+SCORE_CHUNK_SAMPLES = 2**16
 
 
 def select_depth_candidates(
@@ -37,32 +39,44 @@ def select_depth_candidates(
     box: int = 3,
     keep_weight: float = 0.8,
     discontinuity: float = 1.0,
+    best_views: int = 2,
 ) -> torch.Tensor:
     """Replace the upsampled depth at coarse depth discontinuities by the best-matching candidate.
 
     At a fine pixel whose coarse ``(2 radius + 1)^2`` neighbourhood spans more than
     ``discontinuity * span`` in depth, the candidates are its upsampled depth and the depths of
-    those coarse neighbours. Each candidate is scored by the channel mean of the variance cost
-    (:func:`~cvptools.layers.variance_cost_volume`) of this level's features, averaged over a
-    ``box x box`` window; the upsampled depth's score is multiplied by ``keep_weight`` (< 1
-    keeps it unless a neighbour matches clearly better). The lowest score wins. Elsewhere the
-    upsampled depth is returned unchanged. Not differentiable in the choice (an argmin); the
-    chosen depth carries its gradient.
+    those coarse neighbours. A candidate's score at a pixel is the channel mean of the squared
+    difference between the reference feature and each source view's feature warped there at
+    the candidate depth, averaged over the ``best_views`` source views that match best (a
+    pixel next to a foreground object is occluded in some views; the variance over all views
+    would blame the background depth for them), then averaged over a ``box x box`` window.
+    A view that does not see the sample (outside its image or behind it) does not count; a
+    candidate seen by fewer than ``best_views`` views at a pixel of the window is never
+    chosen. The upsampled depth's score is multiplied by ``keep_weight`` (< 1 keeps it unless
+    a neighbour matches clearly better) and the lowest score wins. Elsewhere the upsampled
+    depth is returned unchanged. Scores are computed only at the flagged pixels and their
+    window, so the cost follows the length of the discontinuities, not the image size. Not
+    differentiable in the choice (an argmin); the chosen depth carries its gradient.
+
+    ``coarse`` may have the size of ``upsampled`` (factor 1): one propagation pass at the
+    same level, moving each boundary by up to ``radius`` pixels towards the better match.
 
     Args:
         upsampled: ``(B, H, W)`` upsampled coarser depth (e.g. :func:`upsample_depth`).
         coarse: ``(B, h, w)`` the coarser depth, ``H = f h``, ``W = f w`` for an integer ``f``.
         ref_features: ``(B, C, H, W)`` reference features of this level.
-        src_features: ``(B, N, C, H, W)`` source features, or a sequence of ``N`` tensors
-            ``(B, C, H, W)`` (each is read once per group of :data:`CANDIDATES_PER_CALL`).
+        src_features: ``(B, N, C, H_s, W_s)`` source features, or a sequence of ``N`` tensors
+            ``(B, C, H_s, W_s)`` (each is read once).
         ref: reference cameras ``(B,)`` of image size ``(H, W)``.
-        srcs: source cameras ``(B, N)``.
+        srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
         span: ``(B, H, W)`` residual search span at ``upsampled`` (scene unit).
         radius: coarse neighbourhood radius (px at the coarse level), >= 1.
-        box: odd window (px) averaging each candidate's cost, >= 1.
-        keep_weight: factor on the upsampled depth's cost, > 0.
+        box: odd window (px) averaging each candidate's score, >= 1.
+        keep_weight: factor on the upsampled depth's score, > 0.
         discontinuity: neighbourhood depth spread, in units of ``span``, above which a pixel
             is re-chosen, >= 0.
+        best_views: number of best-matching source views averaged, >= 1 (at most ``N`` are
+            used).
 
     Returns:
         ``(B, H, W)`` depth.
@@ -79,6 +93,7 @@ def select_depth_candidates(
     if H % h or W % w or H // h != W // w:
         raise ValueError(f"upsampled {H}x{W} must be an integer multiple of coarse {h}x{w}")
     check_shape(span, "span", (B, H, W))
+    check_shape(ref_features, "ref_features", (B, "C", H, W))
     if not (isinstance(radius, int) and radius >= 1):
         raise ValueError(f"radius must be an int >= 1, got {radius!r}")
     if not (isinstance(box, int) and box >= 1 and box % 2):
@@ -87,33 +102,97 @@ def select_depth_candidates(
         raise ValueError(f"keep_weight must be > 0, got {keep_weight}")
     if not discontinuity >= 0:
         raise ValueError(f"discontinuity must be >= 0, got {discontinuity}")
+    if not (isinstance(best_views, int) and best_views >= 1):
+        raise ValueError(f"best_views must be an int >= 1, got {best_views!r}")
+    views = _views(src_features, srcs, ref_features.shape[1])
     factor, k = H // h, 2 * radius + 1
     padded = F.pad(coarse[:, None], (radius,) * 4, mode="replicate")
     neighbours = F.unfold(padded, k).view(B, k * k, h, w)
     spread = neighbours.amax(1) - neighbours.amin(1)
-    edge = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
-    edge = edge > discontinuity * span
+    if factor > 1:
+        spread = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
+        neighbours = F.interpolate(neighbours, scale_factor=factor, mode="nearest")
+    edge = spread > discontinuity * span
     if not bool(edge.any()):
         return upsampled
-    candidates = torch.cat(
-        [upsampled[:, None], F.interpolate(neighbours, scale_factor=factor, mode="nearest")], 1
-    )  # (B, 1 + k^2, H, W)
-    if not isinstance(src_features, torch.Tensor):
-        src_features = list(src_features)
+    candidates = torch.cat([upsampled[:, None], neighbours], 1)  # (B, 1 + k^2, H, W)
     with torch.no_grad():  # the choice is an argmin: no gradient through the scores
-        costs = []
-        for g in range(0, candidates.shape[1], CANDIDATES_PER_CALL):
-            group = candidates[:, g:g + CANDIDATES_PER_CALL].detach()
-            costs.append(
-                variance_cost_volume(ref_features, src_features, ref, srcs, group).mean(1)
-            )
-        cost = torch.cat(costs, 1)
+        scored = edge
+        if box > 1:  # the window of every flagged pixel
+            scored = F.max_pool2d(edge[:, None].float(), box, 1, box // 2)[:, 0] > 0
+        cost = _best_views_cost(
+            ref_features, views, ref, srcs, candidates.detach(), scored, best_views
+        )
         if box > 1:
             cost = F.avg_pool2d(cost, box, 1, box // 2, count_include_pad=False)
         cost[:, 0] *= keep_weight
         choice = cost.argmin(1, keepdim=True)
     best = candidates.gather(1, choice)[:, 0]
     return torch.where(edge, best, upsampled)
+
+
+def _views(src_features, srcs: Camera, C: int) -> list[torch.Tensor]:
+    """The ``N`` source feature maps ``(B, C, H_s, W_s)``, checked against ``srcs``."""
+    if len(srcs.batch_shape) != 2:
+        raise ValueError(f"srcs must have batch shape (B, N), got {tuple(srcs.batch_shape)}")
+    B, N = srcs.batch_shape
+    if isinstance(src_features, torch.Tensor):
+        check_shape(src_features, "src_features", (B, N, C, srcs.height, srcs.width))
+        return list(src_features.unbind(1))
+    views = list(src_features)
+    if len(views) != N:
+        raise ValueError(f"src_features holds {len(views)} views, srcs has {N}")
+    for i, f in enumerate(views):
+        check_shape(f, f"src_features[{i}]", (B, C, srcs.height, srcs.width))
+    return views
+
+
+def _best_views_cost(
+    ref_features: torch.Tensor,
+    views: list[torch.Tensor],
+    ref: Camera,
+    srcs: Camera,
+    candidates: torch.Tensor,
+    where: torch.Tensor,
+    best_views: int,
+) -> torch.Tensor:
+    """``(B, K, H, W)`` float32 scores of ``candidates`` ``(B, K, H, W)`` at the pixels of
+    ``where`` ``(B, H, W)`` (other pixels hold arbitrary values; +inf: seen by too few views).
+
+    The flagged pixels are gathered into one row of ``P`` pixels per sample, so the warping
+    works on ``(B, K, 1, P)`` depths along the gathered reference rays.
+    """
+    B, C, H, W = ref_features.shape
+    K = candidates.shape[1]
+    flat = where.reshape(B, H * W)
+    P = int(flat.sum(1).max())
+    # Flagged pixels first (stable), padded with unflagged ones whose scores are never read.
+    idx = torch.argsort((~flat).to(torch.uint8), dim=1, stable=True)[:, :P]
+    depth = candidates.reshape(B, K, H * W).gather(2, idx[:, None].expand(-1, K, -1))
+    ref_f = ref_features.reshape(B, C, H * W).gather(2, idx[:, None].expand(-1, C, -1))
+    ref_f = ref_f.float()
+    per_view = torch.empty(B, len(views), K, P, device=depth.device)
+    chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
+    for i, feat in enumerate(views):
+        src = srcs.view(i)
+        Hs, Ws = src.image_size
+        rays, b = _reference_rays(ref, src, depth.dtype)
+        rays = rays.reshape(B, H * W, 3).gather(1, idx[..., None].expand(-1, -1, 3))
+        for p0 in range(0, P, chunk):
+            p1 = min(P, p0 + chunk)
+            pix, front = _project_rays(depth[:, :, None, p0:p1], rays[:, None, p0:p1], b)
+            valid = _inside_source(pix, front, Hs, Ws)[:, :, 0]  # (B, K, p)
+            norm = normalize_pixel_coordinates(pix[:, :, 0], Hs, Ws).to(feat.dtype)
+            warped = F.grid_sample(
+                feat, norm, mode="bilinear", padding_mode="zeros", align_corners=True
+            ).float()  # (B, C, K, p)
+            score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
+            per_view[:, i, :, p0:p1] = score.masked_fill_(~valid, float("inf"))
+    kept = min(best_views, len(views))
+    score = per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
+    out = torch.zeros(B, K, H * W, device=depth.device)
+    out.scatter_(2, idx[:, None].expand(-1, K, -1), score)
+    return out.view(B, K, H, W)
 
 
 class DepthCandidateSelection(nn.Module):
@@ -124,17 +203,19 @@ class DepthCandidateSelection(nn.Module):
         box: cost averaging window (3).
         keep_weight: factor on the upsampled depth's cost (0.8).
         discontinuity: spread threshold in units of the search span (1.0).
+        best_views: source views averaged in each score (2).
     """
 
     def __init__(self, radius: int = 2, box: int = 3, keep_weight: float = 0.8,
-                 discontinuity: float = 1.0) -> None:
+                 discontinuity: float = 1.0, best_views: int = 2) -> None:
         super().__init__()
         self.radius, self.box = radius, box
         self.keep_weight, self.discontinuity = keep_weight, discontinuity
+        self.best_views = best_views
 
     def forward(self, upsampled, coarse, ref_features, src_features, ref, srcs, span):
         """See :func:`select_depth_candidates`; returns ``(B, H, W)``."""
         return select_depth_candidates(
             upsampled, coarse, ref_features, src_features, ref, srcs, span,
-            self.radius, self.box, self.keep_weight, self.discontinuity,
+            self.radius, self.box, self.keep_weight, self.discontinuity, self.best_views,
         )

@@ -84,11 +84,16 @@ class CVPConfig:
         upsampling: how a finer level gets its starting depth: ``"bicubic"`` (the paper) or
             ``"select"``: bicubic, then at coarse depth discontinuities the best-matching of
             the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
-            against the foreground fattening at object boundaries that no residual search can
-            undo). ``"select"`` keeps a level's features of all views at once (memory grows
-            with V by ``V F H W`` floats) and costs ~1.5 s per 640x480 view on 2 cores; on 10
-            held-out synthetic scenes at 640x480 it cuts the mean depth error by a quarter
-            (3.61 -> 2.75 mm with the bundled weights).
+            scored on the 2 best-matching source views), against the foreground fattening at
+            object boundaries that no residual search can undo. ``"select"`` keeps a level's
+            features of all views at once (memory grows with V by ``V F H W`` floats) and
+            costs ~1.5 s per 640x480 view on 2 cores; on 10 held-out synthetic scenes at
+            640x480 it cuts the mean depth error of the bundled weights from 3.61 to
+            2.15 mm (see ``cvptools/weights/README.md``).
+        propagation_passes: with ``"select"``, passes of the same selection run at each
+            refined level on that level's own depth estimate (factor 1, radius 2), each moving
+            a blurred boundary up to 2 px towards the better match (3). The level's output
+            depth is the propagated one; its confidence is that of the soft-argmax. 0: none.
         legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
             reproducing the released implementation's numerics (``True`` = all switches,
             a dict as written by :meth:`to_dict` is accepted).
@@ -104,6 +109,7 @@ class CVPConfig:
     precision: str = "fp32"
     norm_stats: str = "running"
     upsampling: str = "bicubic"
+    propagation_passes: int = 3
     legacy: LegacyOptions | None = None
 
     def __post_init__(self) -> None:
@@ -123,6 +129,10 @@ class CVPConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.upsampling not in UPSAMPLINGS:
             raise ValueError(f"upsampling must be one of {UPSAMPLINGS}, got {self.upsampling!r}")
+        if not (isinstance(self.propagation_passes, int) and self.propagation_passes >= 0):
+            raise ValueError(
+                f"propagation_passes must be an int >= 0, got {self.propagation_passes!r}"
+            )
         if self.norm_stats not in NORM_STATS:
             raise ValueError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
         self.feature_channels = tuple(int(c) for c in self.feature_channels)
@@ -373,6 +383,9 @@ class CVPMVSNet(nn.Module):
                     if chosen is not up:
                         up = chosen
                         hyp, rng = self.residual(up, ref_l, srcs_l)
+            propagate = rng is not None and cfg.upsampling == "select"
+            if propagate and cfg.propagation_passes:
+                ref_f, src_f = feats[:, 0], feats[:, 1:]  # kept for the passes below
             if feats is not None:
                 cost = variance_cost_volume(feats[:, 0], feats[:, 1:], ref_l, srcs_l, hyp)
             else:  # one view at a time: peak memory does not grow with V
@@ -387,6 +400,12 @@ class CVPMVSNet(nn.Module):
             logits = self._regularize(cost, lp)
             del cost
             depth, conf, _ = soft_argmax_depth(logits, hyp, cfg.confidence_window)
+            if propagate and cfg.propagation_passes:
+                for _ in range(cfg.propagation_passes):
+                    depth = select_depth_candidates(
+                        depth, depth, ref_f, src_f, ref_l, srcs_l, rng.span
+                    )
+                del ref_f, src_f
             per_level[level] = (depth, conf, hyp, rng, up, logits)
         for level in range(levels):
             d, c, h, r, u, lg = per_level[level]

@@ -20,6 +20,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from cvptools._atomic import atomic_path
+from cvptools.geometry.camera import look_at
 
 __all__ = [
     "GlobalBatchSampler",
@@ -183,18 +184,7 @@ class EpochDataset(Dataset):
 
 
 # ---------------------------------------------------------------------- analytic planes
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """4x4 world-to-camera of a camera at ``center`` looking at ``target`` (y down)."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    E = np.eye(4)
-    E[:3, :3] = R
-    E[:3, 3] = -R @ center
-    return E
+_DOWN = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)  # world +y shows as image +y
 
 
 class PlaneSceneDataset(Dataset):
@@ -237,7 +227,8 @@ class PlaneSceneDataset(Dataset):
         for v in range(1, V):
             a = phase0 + 2 * np.pi * (v - 1) / max(1, V - 1)
             r = rng.uniform(40, 80)
-            exts.append(_look_at(np.array([r * np.cos(a), r * np.sin(a), 0.0]), target))
+            center = torch.tensor([r * np.cos(a), r * np.sin(a), 0.0], dtype=torch.float64)
+            exts.append(look_at(center, torch.from_numpy(target), _DOWN).numpy())
         z0 = rng.uniform(520, 680)
         tilt, azim = np.radians(rng.uniform(0, 30)), rng.uniform(0, 2 * np.pi)
         n = np.array([np.sin(tilt) * np.cos(azim), np.sin(tilt) * np.sin(azim), -np.cos(tilt)])

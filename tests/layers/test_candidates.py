@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from naive_reference import make_rig, naive_variance
+from naive_reference import make_rig, naive_warp
 
 from cvptools.data.synthetic import TEST_SEEDS, make_scene
 from cvptools.geometry.camera import Camera
@@ -13,21 +13,42 @@ from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
 
 
-def _setup(seed=3):
-    cams = make_rig(seed, 3, [(8, 12)] * 3, batch=1)
+def _setup(seed=3, views=5):
+    cams = make_rig(seed, views, [(8, 12)] * views, batch=1)
     if isinstance(cams, Camera):
-        cams = [cams[:, i] for i in range(3)]
+        cams = [cams[:, i] for i in range(views)]
     ref, srcs = cams[0], Camera.stack(cams[1:], dim=1)
     g = torch.Generator().manual_seed(seed)
-    feats = torch.rand(1, 3, 4, 8, 12, generator=g, dtype=torch.float64)
+    feats = torch.rand(1, views, 4, 8, 12, generator=g, dtype=torch.float64)
     coarse = torch.full((1, 4, 6), 10.0, dtype=torch.float64)
     coarse[:, :, 3:] = 11.5  # a step between coarse columns 2 and 3
     coarse += 0.05 * torch.rand(1, 4, 6, generator=g, dtype=torch.float64)
     return ref, srcs, feats, coarse
 
 
-def _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, disc):
-    """Loops over fine pixels and candidates; the cost from naive_variance (two-pass)."""
+def _best_views_cost(feats, ref, srcs, cands, best):
+    """``(K, H, W)``: per candidate and pixel, the mean over the ``best`` lowest per-view
+    scores (channel-mean squared difference to the reference), by loops; inf when fewer than
+    ``best`` views see the sample."""
+    K, H, W = cands.shape
+    ref_f = feats[0, 0]
+    out = torch.empty(K, H, W, dtype=torch.float64)
+    for c in range(K):
+        per_view = []
+        for i in range(srcs.batch_shape[1]):
+            warped, ok = naive_warp(feats[0, 1 + i], ref, srcs.view(i), 0, cands[c])
+            score = ((warped - ref_f) ** 2).mean(0)
+            per_view.append(torch.where(ok, score, torch.full_like(score, float("inf"))))
+        per_view = torch.stack(per_view)
+        for y in range(H):
+            for x in range(W):
+                vals = sorted(per_view[:, y, x].tolist())[: min(best, len(per_view))]
+                out[c, y, x] = sum(vals) / len(vals)
+    return out
+
+
+def _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, disc, best):
+    """Loops over fine pixels and candidates."""
     _, h, w = coarse.shape
     H, W = up.shape[-2:]
     f = H // h
@@ -43,8 +64,7 @@ def _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, disc):
                     c[y, x] = coarse[0, cy, cx]
             cands.append(c)
     cands = torch.stack(cands)  # (1 + k^2, H, W)
-    srcs_l = [srcs.view(i) for i in range(srcs.batch_shape[1])]
-    cost = naive_variance(feats[0, 0], list(feats[0, 1:]), ref, srcs_l, 0, cands).mean(0)
+    cost = _best_views_cost(feats, ref, srcs, cands, best)
     pooled = torch.empty_like(cost)
     r = box // 2
     for y in range(H):
@@ -64,20 +84,31 @@ def _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, disc):
     return out[None]
 
 
-@pytest.mark.parametrize("radius,box,keep", [(1, 1, 1.0), (2, 3, 0.8)])
-def test_selection_matches_brute_force(radius, box, keep):
-    ref, srcs, feats, coarse = _setup()
+@pytest.mark.parametrize("radius,box,keep,best", [(1, 1, 1.0, 1), (2, 3, 0.8, 2), (1, 3, 0.8, 5)])
+def test_selection_matches_brute_force(radius, box, keep, best):
+    ref, srcs, feats, coarse = _setup(7)  # a seed where every setting re-chooses pixels
     up = upsample_depth(coarse)
     span = torch.full_like(up, 1.0)
     got = select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:], ref, srcs, span,
-                                  radius, box, keep, 0.5)
-    want = _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, 0.5)
+                                  radius, box, keep, 0.5, best)
+    want = _brute_force(up, coarse, feats, ref, srcs, span, radius, box, keep, 0.5, best)
     assert (got != up).any()  # something was re-chosen
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
     # Module form, lazily given source views: the same.
-    mod = DepthCandidateSelection(radius, box, keep, 0.5)
+    mod = DepthCandidateSelection(radius, box, keep, 0.5, best)
     again = mod(up, coarse, feats[:, 0], list(feats[0, 1:, None].unbind(0)), ref, srcs, span)
     torch.testing.assert_close(again, got, rtol=0, atol=0)
+
+
+def test_same_level_pass_matches_brute_force():
+    """Factor 1 (coarse = upsampled, as in the network's propagation passes)."""
+    ref, srcs, feats, coarse = _setup(7)
+    depth = upsample_depth(coarse)
+    span = torch.full_like(depth, 1.0)
+    got = select_depth_candidates(depth, depth, feats[:, 0], feats[:, 1:], ref, srcs, span)
+    want = _brute_force(depth, depth, feats, ref, srcs, span, 2, 3, 0.8, 1.0, 2)
+    assert (got != depth).any()
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
 
 
 def test_smooth_coarse_depth_is_left_alone():
@@ -99,9 +130,12 @@ def test_arguments_are_checked():
                                 span[:, :, :-1])
     with pytest.raises(ValueError, match="span"):
         select_depth_candidates(*args, span[:, :-1])
+    with pytest.raises(ValueError, match="src_features"):
+        select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:3], ref, srcs, span)
     for kw, match in (({"radius": 0}, "radius"), ({"box": 2}, "box"),
-                      ({"keep_weight": 0.0}, "keep_weight"), ({"discontinuity": -1.0},
-                                                                "discontinuity")):
+                      ({"keep_weight": 0.0}, "keep_weight"),
+                      ({"discontinuity": -1.0}, "discontinuity"),
+                      ({"best_views": 0}, "best_views")):
         with pytest.raises(ValueError, match=match):
             select_depth_candidates(*args, span, **kw)
 

@@ -7,7 +7,7 @@ import copy
 
 import pytest
 import torch
-from naive_reference import make_rig
+from naive_reference import make_rig, randomise_batchnorm
 
 import cvptools.layers.cost_volume as cost_volume_module
 from cvptools.geometry.camera import Camera
@@ -19,16 +19,7 @@ from cvptools.layers._fastconv import plan_tiles, windows
 
 def _regularizer(seed=0, dtype=torch.float32):
     torch.manual_seed(seed)
-    net = CostRegularization3D().to(dtype).eval()
-    g = torch.Generator().manual_seed(seed)
-    for m in net.modules():
-        if isinstance(m, torch.nn.BatchNorm3d):
-            n = m.num_features
-            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
-            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
-            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
-            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
-    return net
+    return randomise_batchnorm(CostRegularization3D().to(dtype).eval(), seed)
 
 
 def _plain(net, x):

@@ -5,19 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from naive_reference import randomise_batchnorm
 
 from cvptools.layers import CostRegularization3D
-
-
-def _randomise_bn(net, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    for m in net.modules():
-        if isinstance(m, torch.nn.BatchNorm3d):
-            n = m.num_features
-            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
-            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
-            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
-            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
 
 
 def _reference_forward(net, x):
@@ -58,7 +48,7 @@ def test_parameter_count():
 def test_forward_matches_functional_table():
     torch.manual_seed(0)
     net = CostRegularization3D().double().eval()
-    _randomise_bn(net)
+    randomise_batchnorm(net)
     x = torch.randn(2, 16, 4, 6, 8, dtype=torch.float64)
     with torch.no_grad():
         got = net(x)
