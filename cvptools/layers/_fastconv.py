@@ -15,6 +15,7 @@ inference paths compute the same function (equal up to float rounding):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -157,6 +158,7 @@ def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int
     return out
 
 
+@functools.lru_cache(maxsize=256)  # pure; called per view and level with the same sizes
 def plan_tiles(
     height: int, width: int, depth: int, budget: int | None, halo: int, align: int = 1
 ) -> tuple[int, int] | None:
@@ -172,9 +174,12 @@ def plan_tiles(
     def up(v: int) -> int:
         return -(-v // align) * align
 
-    best, best_cost = None, math.inf
+    best, best_cost, last_ch = None, math.inf, None
     for ny in range(1, height // align + 1):
         ch = up(-(-height // ny))
+        if ch == last_ch:  # the same plan as the previous ny (only ~2 sqrt(height) differ)
+            continue
+        last_ch = ch
         wy = min(height, ch + 2 * halo + 2 * align)
         cw_max = (budget // (depth * wy) - 2 * halo - 2 * align) // align * align
         if cw_max >= width:

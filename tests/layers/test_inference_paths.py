@@ -85,6 +85,34 @@ def test_tile_planner():
     assert max(wins) * 8 <= 2**21
 
 
+def _plan_every_row_count(h, w, depth, budget, halo, align):
+    """The planner's rule evaluated at every row count ``ny`` (no skipping, no cache)."""
+    up = lambda v: -(-v // align) * align  # noqa: E731
+    best, best_cost = None, float("inf")
+    for ny in range(1, h // align + 1):
+        ch = up(-(-h // ny))
+        wy = min(h, ch + 2 * halo + 2 * align)
+        cw_max = (budget // (depth * wy) - 2 * halo - 2 * align) // align * align
+        if cw_max < align:
+            continue
+        cw = w if cw_max >= w else up(-(-w // -(-w // cw_max)))
+        cost = (sum(hi - lo for lo, hi, _, _ in windows(h, ch, halo, align))
+                * sum(hi - lo for lo, hi, _, _ in windows(w, cw, halo, align)))
+        if cost < best_cost:
+            best, best_cost = (ch, cw), cost
+    return best
+
+
+@pytest.mark.parametrize("h,w,depth,budget,halo,align", [
+    (480, 640, 1, 2**16, 9, 1), (123, 457, 8, 2**14, 18, 2), (1184, 1600, 8, 2**21, 18, 2),
+    (61, 80, 48, 2**15, 5, 2), (600, 800, 16, 2**18, 12, 1)])
+def test_tile_planner_skips_only_repeated_plans(h, w, depth, budget, halo, align):
+    """Skipping row counts that give the same core height, and caching, change no plan."""
+    want = _plan_every_row_count(h, w, depth, budget, halo, align)
+    assert plan_tiles(h, w, depth, budget, halo, align) == want
+    assert plan_tiles(h, w, depth, budget, halo, align) == want  # cached
+
+
 @pytest.mark.parametrize("pos", [(24, 24), (25, 23)])
 def test_receptive_field_radius_bounds_the_halo(pos):
     """Input pixels that influence one output pixel lie within RECEPTIVE_RADIUS of it."""
