@@ -129,7 +129,7 @@ class CVPConfig:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.upsampling not in UPSAMPLINGS:
             raise ValueError(f"upsampling must be one of {UPSAMPLINGS}, got {self.upsampling!r}")
-        if not (isinstance(self.propagation_passes, int) and self.propagation_passes >= 0):
+        if type(self.propagation_passes) is not int or self.propagation_passes < 0:
             raise ValueError(
                 f"propagation_passes must be an int >= 0, got {self.propagation_passes!r}"
             )

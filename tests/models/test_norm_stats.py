@@ -67,7 +67,7 @@ def test_upsampling_validated_and_round_trips():
     cfg = CVPConfig(upsampling="select")
     assert CVPConfig.from_dict(cfg.to_dict()) == cfg
     assert CVPConfig().upsampling == "bicubic"  # the paper's, unless asked
-    for bad in (-1, 1.5):
+    for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="propagation_passes"):
             CVPConfig(propagation_passes=bad)
     cfg = CVPConfig(upsampling="select", propagation_passes=3)
