@@ -44,8 +44,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="arithmetic of the convolutions (geometry stays float32; default fp32)")
     g.add_argument("--upsampling", choices=("bicubic", "select"), default=None,
                    help="how finer levels start: bicubic (the paper) or select (best-matching "
-                        "coarse neighbour at depth discontinuities); default: the checkpoint's "
-                        "(select for the bundled weights)")
+                        "coarse neighbour at depth discontinuities, then propagated within "
+                        "each level); default: the checkpoint's (select for the bundled weights)")
     g.add_argument("--device", default="auto",
                    help="auto (CUDA when available), cpu, cuda or cuda:N (default auto)")
 
