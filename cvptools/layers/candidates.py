@@ -19,6 +19,7 @@ from torch import nn
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.warping import _inside_source, _project_rays, _reference_rays
+from cvptools.layers.cost_volume import _source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
 
@@ -138,13 +139,7 @@ def _views(src_features, srcs: Camera, C: int) -> list[torch.Tensor]:
     B, N = srcs.batch_shape
     if isinstance(src_features, torch.Tensor):
         check_shape(src_features, "src_features", (B, N, C, srcs.height, srcs.width))
-        return list(src_features.unbind(1))
-    views = list(src_features)
-    if len(views) != N:
-        raise ValueError(f"src_features holds {len(views)} views, srcs has {N}")
-    for i, f in enumerate(views):
-        check_shape(f, f"src_features[{i}]", (B, C, srcs.height, srcs.width))
-    return views
+    return list(_source_views(src_features, B, C, srcs))  # checks a sequence's views
 
 
 def _best_views_cost(

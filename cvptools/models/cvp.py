@@ -266,23 +266,6 @@ class CVPMVSNet(nn.Module):
             else:
                 logits = per_sample_batch_stats(self.regularizer, cost)
         return logits.to(_work_dtype(cost))
-        norms = [m for m in self.regularizer.modules()
-                 if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-        saved = [(m.momentum, m.num_batches_tracked.clone()
-                  if m.num_batches_tracked is not None else None) for m in norms]
-        self.regularizer.train()
-        try:
-            for m in norms:
-                m.momentum = 0.0  # batch statistics, running averages unchanged
-            with self._autocast(cost.device, low_precision):
-                logits = torch.cat([self.regularizer(c.unsqueeze(0)) for c in cost])
-        finally:
-            self.regularizer.eval()
-            for m, (momentum, tracked) in zip(norms, saved):
-                m.momentum = momentum
-                if tracked is not None:
-                    m.num_batches_tracked.copy_(tracked)
-        return logits.to(_work_dtype(cost))
 
     @staticmethod
     def validate_inputs(
@@ -383,8 +366,8 @@ class CVPMVSNet(nn.Module):
                     if chosen is not up:
                         up = chosen
                         hyp, rng = self.residual(up, ref_l, srcs_l)
-            propagate = rng is not None and cfg.upsampling == "select"
-            if propagate and cfg.propagation_passes:
+            passes = cfg.propagation_passes if rng is not None and cfg.upsampling == "select" else 0
+            if passes:
                 ref_f, src_f = feats[:, 0], feats[:, 1:]  # kept for the passes below
             if feats is not None:
                 cost = variance_cost_volume(feats[:, 0], feats[:, 1:], ref_l, srcs_l, hyp)
@@ -400,8 +383,8 @@ class CVPMVSNet(nn.Module):
             logits = self._regularize(cost, lp)
             del cost
             depth, conf, _ = soft_argmax_depth(logits, hyp, cfg.confidence_window)
-            if propagate and cfg.propagation_passes:
-                for _ in range(cfg.propagation_passes):
+            if passes:
+                for _ in range(passes):
                     depth = select_depth_candidates(
                         depth, depth, ref_f, src_f, ref_l, srcs_l, rng.span
                     )
