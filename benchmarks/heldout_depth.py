@@ -1,8 +1,10 @@
 """Depth accuracy of a checkpoint on held-out synthetic test scenes (issue 5's validation table).
 
 For each of ``--scenes`` test seeds (``cvptools.data.synthetic.TEST_SEEDS``, never used for
-training) a scene is rendered at ``--size`` and the network estimates the depth of one
-reference view from it and its ``--views - 1`` best source views (pair.txt order). Metrics are
+training; sessions 3 and 4 chose inference settings on some of them, see the weights README)
+or, with ``--split val``, validation seeds (``VAL_SEEDS``, the split to choose checkpoints
+and settings on), a scene is rendered at ``--size`` and the network estimates the depth of
+one reference view from it and its ``--views - 1`` best source views (pair.txt order). Metrics are
 computed on GT-valid pixels: mean absolute error (mm) and the share within 1, 2 and 4 mm,
 plus the same split at depth discontinuities (``depth_edge_mask``: pixels within
 ``--edge-band`` px of a GT depth jump over ``--edge-jump`` mm) and on the surfaces elsewhere.
@@ -20,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from cvptools.data.synthetic import TEST_SEEDS, make_scene
+from cvptools.data.synthetic import TEST_SEEDS, VAL_SEEDS, make_scene
 from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
 
@@ -29,6 +31,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--weights", default=None, help="checkpoint (default: bundled weights)")
     p.add_argument("--scenes", type=int, default=10, help="number of test scenes")
+    p.add_argument("--split", default="test", choices=("test", "val"),
+                   help="scene seeds: TEST_SEEDS (report) or VAL_SEEDS (choose)")
     p.add_argument("--size", default="640x480", help="WxH in pixels")
     p.add_argument("--views", type=int, default=5, help="views per sample incl. reference")
     p.add_argument("--planes", type=int, default=96, help="coarse planes")
@@ -36,6 +40,8 @@ def main() -> None:
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     p.add_argument("--upsampling", default=None, choices=("bicubic", "select"),
                    help="CVPConfig.upsampling (default: the checkpoint's)")
+    p.add_argument("--norm-stats", default=None, choices=("running", "volume"),
+                   help="CVPConfig.norm_stats (default: the checkpoint's)")
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
     p.add_argument("--ref-view", type=int, default=0, help="reference view id in the rig")
     p.add_argument("--edge-band", type=int, default=4,
@@ -49,6 +55,11 @@ def main() -> None:
     overrides = dict(levels=levels, coarse_planes=args.planes, precision=args.precision)
     if args.upsampling:
         overrides["upsampling"] = args.upsampling
+    if args.norm_stats:
+        overrides["norm_stats"] = args.norm_stats
+    seeds = list(TEST_SEEDS if args.split == "test" else VAL_SEEDS)
+    if not 1 <= args.scenes <= len(seeds):
+        p.error(f"--scenes must be in 1..{len(seeds)}, got {args.scenes}")
     if args.weights:
         net = CVPMVSNet.load(args.weights)
         import dataclasses
@@ -64,7 +75,7 @@ def main() -> None:
     print(f"{'seed':>6} {'mae mm':>8} {'<1mm':>7} {'<2mm':>7} {'<4mm':>7} {'s/view':>7} "
           f"{'edge px':>7} {'mae edge':>8} {'mae surf':>8}")
     for i in range(args.scenes):
-        seed = TEST_SEEDS[i]
+        seed = seeds[i]
         scene = make_scene(seed, width=w, height=h, num_views=args.rig_views, point_spacing=None)
         ref = args.ref_view
         srcs = [s for s, _ in scene.pairs[ref]][: args.views - 1]

@@ -7,6 +7,7 @@ from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.layers import _fastconv as fc
+from cvptools.layers._bf16_conv3d import Conv3d, ConvTranspose3d
 
 __all__ = ["ConvBnReLU3d", "CostRegularization3D", "per_sample_batch_stats"]
 
@@ -68,11 +69,15 @@ def per_sample_batch_stats(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 class ConvBnReLU3d(nn.Sequential):
-    """``Conv3d`` (no bias) + ``BatchNorm3d`` + ``ReLU``; 3x3x3, padding 1."""
+    """``Conv3d`` (no bias) + ``BatchNorm3d`` + ``ReLU``; 3x3x3, padding 1.
+
+    The convolution is a :class:`torch.nn.Conv3d` whose weight gradient stays correct under
+    CPU bfloat16 autocast (torch 2.13's oneDNN kernel returns NaN / garbage for some shapes).
+    """
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1) -> None:
         super().__init__(
-            nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+            Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
             nn.BatchNorm3d(out_channels),
             nn.ReLU(inplace=True),
         )
@@ -81,7 +86,7 @@ class ConvBnReLU3d(nn.Sequential):
 class _DeconvBnReLU3d(nn.Sequential):
     def __init__(self, in_channels: int, out_channels: int, stride: int) -> None:
         super().__init__(
-            nn.ConvTranspose3d(
+            ConvTranspose3d(
                 in_channels, out_channels, 3, stride=stride, padding=1,
                 output_padding=stride - 1, bias=False,
             ),
@@ -139,7 +144,7 @@ class CostRegularization3D(nn.Module):
         self.conv4a = ConvBnReLU3d(b4, b4)
         self.conv5 = _DeconvBnReLU3d(b4, b2, stride=1)
         self.conv6 = _DeconvBnReLU3d(b2, b1, stride=2)
-        self.prob0 = nn.Conv3d(b1, 1, 3, padding=1)
+        self.prob0 = Conv3d(b1, 1, 3, padding=1)
         self.in_channels = in_channels
 
     def _check_cost(self, cost: torch.Tensor) -> None:

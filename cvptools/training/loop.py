@@ -470,8 +470,7 @@ class Trainer:
                     if self._skipped_run >= MAX_SKIPPED_STEPS:
                         raise TrainingDiverged(
                             f"{self._skipped_run} consecutive steps had non-finite gradients "
-                            f"(precision {cfg.precision}; bf16 on CPU is known to give NaN "
-                            "weight gradients in torch 2.13's oneDNN 3D convolutions, use "
+                            f"(precision {cfg.precision}; try a lower --lr, --grad-clip or "
                             "fp32); the last good checkpoint is "
                             f"{self.out / 'last.pt'}")
                 else:

@@ -21,8 +21,8 @@ def rows(out, kind):
 class Repeated(Dataset):
     """One fixed item repeated: every batch is the same."""
 
-    def __init__(self, n=16):
-        self.item = PlaneSceneDataset(1, 32, 40, 2)[0]
+    def __init__(self, n=16, height=32, width=40):
+        self.item = PlaneSceneDataset(1, height, width, 2)[0]
         self.n = n
 
     def __len__(self):
@@ -208,3 +208,15 @@ def test_init_weights_fine_tunes_from_a_saved_network(tmp_path):
                       progress=False, quiet=True)
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         missing._setup()
+
+
+def test_bf16_training_steps_have_finite_gradients(tmp_path):
+    # 160x128 with 8 residual hypotheses puts a (B, 32, 4, 64, 80) volume through the
+    # regulariser's stride-2 stage: the shape whose oneDNN bf16 weight gradient is broken
+    cfg = tiny_cfg(height=128, width=160, residual_hypotheses=8, batch_size=1, lr=1e-3,
+                   max_steps_per_epoch=3, val_scenes=0, precision="bf16")
+    tr = Trainer(cfg, tmp_path, train_set=Repeated(4, 128, 160), progress=False, quiet=True)
+    res = tr.fit()
+    assert res.global_step == 3
+    assert tr.extra["skipped_steps"] == 0
+    assert all(torch.isfinite(p).all() for p in tr.net.parameters())
