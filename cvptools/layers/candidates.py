@@ -18,7 +18,7 @@ from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import _inside_source, _project_rays, _reference_rays
+from cvptools.geometry.warping import _inside_source, _project_rays, relative_projection
 from cvptools.layers.cost_volume import _source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
@@ -106,30 +106,89 @@ def select_depth_candidates(
     if not (isinstance(best_views, int) and best_views >= 1):
         raise ValueError(f"best_views must be an int >= 1, got {best_views!r}")
     views = _views(src_features, srcs, ref_features.shape[1])
-    factor, k = H // h, 2 * radius + 1
-    padded = F.pad(coarse[:, None], (radius,) * 4, mode="replicate")
-    neighbours = F.unfold(padded, k).view(B, k * k, h, w)
-    spread = neighbours.amax(1) - neighbours.amin(1)
-    if factor > 1:
-        spread = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
-        neighbours = F.interpolate(neighbours, scale_factor=factor, mode="nearest")
-    edge = spread > discontinuity * span
-    if not bool(edge.any()):
-        return upsampled
-    candidates = torch.cat([upsampled[:, None], neighbours], 1)  # (B, 1 + k^2, H, W)
+    factor, k, HW = H // h, 2 * radius + 1, H * W
     with torch.no_grad():  # the choice is an argmin: no gradient through the scores
+        # spread of each coarse k x k neighbourhood (edges replicated), at the fine pixels
+        padded = F.pad(coarse.detach()[:, None], (radius,) * 4, mode="replicate")
+        spread = (F.max_pool2d(padded, k, 1) + F.max_pool2d(-padded, k, 1))[:, 0]
+        if factor > 1:
+            spread = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
+        edge = spread > discontinuity * span
+        if not bool(edge.any()):
+            return upsampled
         scored = edge
         if box > 1:  # the window of every flagged pixel
             scored = F.max_pool2d(edge[:, None].float(), box, 1, box // 2)[:, 0] > 0
-        cost = _best_views_cost(
-            ref_features, views, ref, srcs, candidates.detach(), scored, best_views
-        )
-        if box > 1:
-            cost = F.avg_pool2d(cost, box, 1, box // 2, count_include_pad=False)
+        # Everything below works on gathered pixels: the scored ones (P per sample) and the
+        # flagged ones (E), as sorted flat indices padded with HW.
+        at = _flat_indices(scored.reshape(B, HW))  # (B, P)
+        at_c = at.clamp_max(HW - 1)
+        nb = _neighbour_indices(at_c, W, factor, h, w, radius)  # (B, k^2, P)
+        cands = torch.cat([upsampled.detach().reshape(B, 1, HW).gather(2, at_c[:, None]),
+                           coarse.detach().reshape(B, 1, h * w).expand(-1, k * k, -1)
+                           .gather(2, nb)], 1)  # (B, K, P)
+        cost = _best_views_cost(ref_features, views, ref, srcs, cands, at_c, W, best_views)
+        flagged = _flat_indices(edge.reshape(B, HW))  # (B, E)
+        flagged_c = flagged.clamp_max(HW - 1)
+        if box > 1:  # (with box 1 the flagged pixels are the scored ones)
+            cost = _box_mean(cost, at, flagged_c, H, W, box)
         cost[:, 0] *= keep_weight
-        choice = cost.argmin(1, keepdim=True)
-    best = candidates.gather(1, choice)[:, 0]
-    return torch.where(edge, best, upsampled)
+        choice = cost.argmin(1)  # (B, E)
+        # the chosen candidate's source: the upsampled map or a coarse pixel
+        nb_e = _neighbour_indices(flagged_c, W, factor, h, w, radius)  # (B, k^2, E)
+        coarse_at = nb_e.gather(1, (choice - 1).clamp_min(0)[:, None])[:, 0]
+    # gathered with gradient: the chosen depth carries it
+    best = torch.where(choice == 0, upsampled.reshape(B, HW).gather(1, flagged_c),
+                       coarse.reshape(B, h * w).gather(1, coarse_at))
+    flat = torch.cat([upsampled.reshape(B, HW), upsampled.new_zeros(B, 1)], 1)
+    return flat.scatter(1, flagged, best.to(flat.dtype))[:, :HW].reshape(B, H, W)
+
+
+def _flat_indices(mask: torch.Tensor) -> torch.Tensor:
+    """``(B, P)`` ascending flat indices of the True entries of ``mask`` ``(B, N)`` per row,
+    ``P`` the largest count, shorter rows padded with ``N``."""
+    B, N = mask.shape
+    nz = mask.nonzero()  # (T, 2), row-major
+    counts = mask.sum(1)
+    out = torch.full((B, int(counts.max())), N, dtype=torch.long, device=mask.device)
+    starts = torch.cumsum(counts, 0) - counts
+    out[nz[:, 0], torch.arange(nz.shape[0], device=mask.device) - starts[nz[:, 0]]] = nz[:, 1]
+    return out
+
+
+def _neighbour_indices(q: torch.Tensor, W: int, factor: int, h: int, w: int,
+                       radius: int) -> torch.Tensor:
+    """``(B, k^2, P)`` flat coarse indices of the ``k x k`` neighbours (row-major, clamped to
+    the image like replicate padding) of the fine pixels with flat indices ``q`` ``(B, P)``."""
+    B, P = q.shape
+    d = torch.arange(-radius, radius + 1, device=q.device)
+    cy = (q // W) // factor
+    cx = (q % W) // factor
+    ny = (cy[:, None, None] + d[None, :, None, None]).clamp(0, h - 1)
+    nx = (cx[:, None, None] + d[None, None, :, None]).clamp(0, w - 1)
+    return (ny * w + nx).reshape(B, -1, P)
+
+
+def _box_mean(cost: torch.Tensor, at: torch.Tensor, flagged: torch.Tensor, H: int, W: int,
+              box: int) -> torch.Tensor:
+    """``(B, K, E)``: per flagged pixel the mean of ``cost`` ``(B, K, P)`` (given at the
+    sorted flat pixels ``at`` ``(B, P)``) over its ``box x box`` window inside the image, all
+    of whose pixels are among ``at``."""
+    B, K, _ = cost.shape
+    E = flagged.shape[1]
+    r = box // 2
+    d = torch.arange(-r, r + 1, device=at.device)
+    y = flagged // W
+    x = flagged % W
+    wy = y[:, :, None, None] + d[None, None, :, None]  # (B, E, box, 1)
+    wx = x[:, :, None, None] + d[None, None, None, :]  # (B, E, 1, box)
+    inside = ((wy >= 0) & (wy < H) & (wx >= 0) & (wx < W)).reshape(B, E * box * box)
+    q = (wy.clamp(0, H - 1) * W + wx.clamp(0, W - 1)).reshape(B, E * box * box)
+    j = torch.searchsorted(at, q).clamp_max(at.shape[1] - 1)
+    vals = cost.gather(2, j[:, None].expand(-1, K, -1)).view(B, K, E, box * box)
+    vals = vals.double().masked_fill_(~inside.view(B, 1, E, box * box), 0.0)
+    count = inside.view(B, E, box * box).sum(-1)
+    return (vals.sum(-1) / count[:, None]).to(cost.dtype)
 
 
 def _views(src_features, srcs: Camera, C: int) -> list[torch.Tensor]:
@@ -147,32 +206,30 @@ def _best_views_cost(
     views: list[torch.Tensor],
     ref: Camera,
     srcs: Camera,
-    candidates: torch.Tensor,
-    where: torch.Tensor,
+    depth: torch.Tensor,
+    at: torch.Tensor,
+    W: int,
     best_views: int,
 ) -> torch.Tensor:
-    """``(B, K, H, W)`` float32 scores of ``candidates`` ``(B, K, H, W)`` at the pixels of
-    ``where`` ``(B, H, W)`` (other pixels hold arbitrary values; +inf: seen by too few views).
+    """``(B, K, P)`` float32 scores of the candidate depths ``depth`` ``(B, K, P)`` at the
+    reference pixels of flat indices ``at`` ``(B, P)`` (+inf: seen by too few views).
 
-    The flagged pixels are gathered into one row of ``P`` pixels per sample, so the warping
-    works on ``(B, K, 1, P)`` depths along the gathered reference rays.
+    The pixels are one row of ``P`` per sample, so the warping works on ``(B, K, 1, P)``
+    depths along the gathered reference rays.
     """
-    B, C, H, W = ref_features.shape
-    K = candidates.shape[1]
-    flat = where.reshape(B, H * W)
-    P = int(flat.sum(1).max())
-    # Flagged pixels first (stable), padded with unflagged ones whose scores are never read.
-    idx = torch.argsort((~flat).to(torch.uint8), dim=1, stable=True)[:, :P]
-    depth = candidates.reshape(B, K, H * W).gather(2, idx[:, None].expand(-1, K, -1))
-    ref_f = ref_features.reshape(B, C, H * W).gather(2, idx[:, None].expand(-1, C, -1))
-    ref_f = ref_f.float()
+    B, C = ref_features.shape[:2]
+    K, P = depth.shape[1:]
+    ref_f = ref_features.reshape(B, C, -1).gather(2, at[:, None].expand(-1, C, -1)).float()
+    # the gathered pixels' homogeneous coordinates (u, v, 1): pixel centres at integers
+    uv1 = torch.stack([at % W, at // W, torch.ones_like(at)], -1).to(depth.dtype)  # (B, P, 3)
     per_view = torch.empty(B, len(views), K, P, device=depth.device)
     chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
     for i, feat in enumerate(views):
         src = srcs.view(i)
         Hs, Ws = src.image_size
-        rays, b = _reference_rays(ref, src, depth.dtype)
-        rays = rays.reshape(B, H * W, 3).gather(1, idx[..., None].expand(-1, -1, 3))
+        A, b = relative_projection(ref, src)
+        rays = torch.einsum("bij,bpj->bpi", A.to(depth.dtype), uv1)  # (B, P, 3)
+        b = b.to(depth.dtype)
         for p0 in range(0, P, chunk):
             p1 = min(P, p0 + chunk)
             pix, front = _project_rays(depth[:, :, None, p0:p1], rays[:, None, p0:p1], b)
@@ -184,10 +241,7 @@ def _best_views_cost(
             score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
             per_view[:, i, :, p0:p1] = score.masked_fill_(~valid, float("inf"))
     kept = min(best_views, len(views))
-    score = per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
-    out = torch.zeros(B, K, H * W, device=depth.device)
-    out.scatter_(2, idx[:, None].expand(-1, K, -1), score)
-    return out.view(B, K, H, W)
+    return per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
 
 
 class DepthCandidateSelection(nn.Module):

@@ -159,3 +159,48 @@ def test_selection_mends_boundaries_of_a_held_out_scene():
                      depth_metrics(d, gt, mask=~edges)["mae"])
     assert res["select"][0] < 0.9 * res["bicubic"][0], res
     assert res["select"][1] < 1.05 * res["bicubic"][1], res
+
+
+def test_batch_with_different_boundaries_matches_each_sample():
+    """Two samples flag different numbers of pixels (the gathered rows are padded)."""
+    cams = make_rig(7, 5, [(8, 12)] * 5, batch=2)
+    if isinstance(cams, Camera):
+        cams = [cams[:, i] for i in range(5)]
+    ref, srcs = cams[0], Camera.stack(cams[1:], dim=1)
+    g = torch.Generator().manual_seed(11)
+    feats = torch.rand(2, 5, 4, 8, 12, generator=g, dtype=torch.float64)
+    coarse = torch.full((2, 4, 6), 10.0, dtype=torch.float64)
+    coarse[0, :, 3:] = 11.5  # a vertical step in sample 0
+    coarse[1, 2:, :] = 12.0  # a horizontal step in sample 1 (more pixels flagged)
+    coarse[1, 3:, 4:] = 9.0
+    coarse += 0.05 * torch.rand(2, 4, 6, generator=g, dtype=torch.float64)
+    up = upsample_depth(coarse)
+    span = torch.full_like(up, 1.0)
+    got = select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:], ref, srcs, span,
+                                  2, 3, 1.0, 0.5, 2)
+    for b in range(2):
+        want = _brute_force(up[b:b + 1], coarse[b:b + 1], feats[b:b + 1], ref[b:b + 1],
+                            srcs[b:b + 1], span[b:b + 1], 2, 3, 1.0, 0.5, 2)
+        assert (want != up[b:b + 1]).any(), b
+        torch.testing.assert_close(got[b:b + 1], want, rtol=0, atol=1e-12)
+
+
+def test_chosen_depth_carries_its_gradient():
+    ref, srcs, feats, coarse = _setup(7)
+    coarse = coarse.clone().requires_grad_()
+    up = upsample_depth(coarse)
+    span = torch.full_like(up, 1.0)
+    got = select_depth_candidates(up, coarse, feats[:, 0], feats[:, 1:], ref, srcs, span)
+    up_d = up.detach()
+    # truth: each output pixel's value is either its upsampled value (gradient of the bicubic
+    # upsampling) or one coarse pixel's value (gradient 1 there)
+    picked = got.detach() != up_d
+    weights = torch.rand(got.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    (got * weights).sum().backward()
+    expect = torch.autograd.grad((upsample_depth(coarse) * weights * ~picked).sum(), coarse)[0]
+    g_c = coarse.grad.clone()
+    for y, x in picked[0].nonzero().tolist():
+        hits = (coarse[0].detach() == got[0, y, x].detach()).nonzero()
+        assert len(hits) == 1  # random coarse values: the source pixel is unique
+        expect[0, hits[0, 0], hits[0, 1]] += weights[0, y, x]
+    torch.testing.assert_close(g_c, expect, rtol=1e-12, atol=1e-12)
