@@ -29,8 +29,10 @@ __all__ = [
 #: Dataset kinds: DTU training layout, MVSNet-layout scene folders, synthetic scenes from
 #: :mod:`cvptools.data.synthetic`, analytic textured planes (tiny smoke-test data).
 DATASETS = ("dtu", "mvsnet", "synthetic", "planes")
-#: ``fp32``; ``bf16`` (autocast of the network's convolutions, CPU or CUDA); ``amp`` (CUDA
-#: float16 autocast of the convolutions with a gradient scaler).
+#: ``fp32``; ``bf16`` (autocast of the network's convolutions, CPU or CUDA; on CPU the 3D
+#: convolutions' weight gradients are computed in float32, see
+#: :mod:`cvptools.layers._bf16_conv3d`); ``amp`` (CUDA float16 autocast of the convolutions
+#: with a gradient scaler); ``fp64`` (exactness checks).
 TRAIN_PRECISIONS = ("fp32", "bf16", "amp", "fp64")
 #: ``auto`` = CUDA when available, else CPU.
 DEVICES = ("auto", "cpu", "cuda")
