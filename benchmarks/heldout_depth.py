@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from cvptools.data.synthetic import TEST_SEEDS, VAL_SEEDS, make_scene
+from cvptools.data.synthetic import SPLIT_SEEDS, make_scene
 from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
 
@@ -57,7 +57,7 @@ def main() -> None:
         overrides["upsampling"] = args.upsampling
     if args.norm_stats:
         overrides["norm_stats"] = args.norm_stats
-    seeds = list(TEST_SEEDS if args.split == "test" else VAL_SEEDS)
+    seeds = SPLIT_SEEDS[args.split]
     if not 1 <= args.scenes <= len(seeds):
         p.error(f"--scenes must be in 1..{len(seeds)}, got {args.scenes}")
     if args.weights:

@@ -119,12 +119,17 @@ def project_reference_rays(
     return pix, front
 
 
-def _reference_rays(ref: Camera, src: Camera, dtype: torch.dtype) -> tuple[torch.Tensor, ...]:
-    """``(A p, b)``: ``(B, H, W, 3)`` per reference pixel ``p`` and ``(B, 3)`` (module doc)."""
+def _reference_rays(
+    ref: Camera, src: Camera, dtype: torch.dtype, at: torch.Tensor | None = None
+) -> tuple[torch.Tensor, ...]:
+    """``(A p, b)``: ``(B, H, W, 3)`` per reference pixel ``p`` and ``(B, 3)`` (module doc);
+    with ``at`` ``(B, P)`` flat pixel indices (``v W + u``), ``(B, P, 3)`` for those only."""
     A, b = relative_projection(ref, src)
     A, b = A.to(dtype), b.to(dtype)
     grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
-    return torch.einsum("bij,hwj->bhwi", A, grid), b
+    if at is None:
+        return torch.einsum("bij,hwj->bhwi", A, grid), b
+    return torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[at]), b
 
 
 def _project_rays(

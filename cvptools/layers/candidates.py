@@ -18,7 +18,7 @@ from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import _inside_source, _project_rays, relative_projection
+from cvptools.geometry.warping import _inside_source, _project_rays, _reference_rays
 from cvptools.layers.cost_volume import _source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
@@ -109,7 +109,7 @@ def select_depth_candidates(
     factor, k, HW = H // h, 2 * radius + 1, H * W
     with torch.no_grad():  # the choice is an argmin: no gradient through the scores
         # spread of each coarse k x k neighbourhood (edges replicated), at the fine pixels
-        padded = F.pad(coarse.detach()[:, None], (radius,) * 4, mode="replicate")
+        padded = F.pad(coarse[:, None], (radius,) * 4, mode="replicate")
         spread = (F.max_pool2d(padded, k, 1) + F.max_pool2d(-padded, k, 1))[:, 0]
         if factor > 1:
             spread = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
@@ -124,10 +124,10 @@ def select_depth_candidates(
         at = _flat_indices(scored.reshape(B, HW))  # (B, P)
         at_c = at.clamp_max(HW - 1)
         nb = _neighbour_indices(at_c, W, factor, h, w, radius)  # (B, k^2, P)
-        cands = torch.cat([upsampled.detach().reshape(B, 1, HW).gather(2, at_c[:, None]),
-                           coarse.detach().reshape(B, 1, h * w).expand(-1, k * k, -1)
+        cands = torch.cat([upsampled.reshape(B, 1, HW).gather(2, at_c[:, None]),
+                           coarse.reshape(B, 1, h * w).expand(-1, k * k, -1)
                            .gather(2, nb)], 1)  # (B, K, P)
-        cost = _best_views_cost(ref_features, views, ref, srcs, cands, at_c, W, best_views)
+        cost = _best_views_cost(ref_features, views, ref, srcs, cands, at_c, best_views)
         flagged = _flat_indices(edge.reshape(B, HW))  # (B, E)
         flagged_c = flagged.clamp_max(HW - 1)
         if box > 1:  # (with box 1 the flagged pixels are the scored ones)
@@ -208,7 +208,6 @@ def _best_views_cost(
     srcs: Camera,
     depth: torch.Tensor,
     at: torch.Tensor,
-    W: int,
     best_views: int,
 ) -> torch.Tensor:
     """``(B, K, P)`` float32 scores of the candidate depths ``depth`` ``(B, K, P)`` at the
@@ -220,16 +219,12 @@ def _best_views_cost(
     B, C = ref_features.shape[:2]
     K, P = depth.shape[1:]
     ref_f = ref_features.reshape(B, C, -1).gather(2, at[:, None].expand(-1, C, -1)).float()
-    # the gathered pixels' homogeneous coordinates (u, v, 1): pixel centres at integers
-    uv1 = torch.stack([at % W, at // W, torch.ones_like(at)], -1).to(depth.dtype)  # (B, P, 3)
     per_view = torch.empty(B, len(views), K, P, device=depth.device)
     chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
     for i, feat in enumerate(views):
         src = srcs.view(i)
         Hs, Ws = src.image_size
-        A, b = relative_projection(ref, src)
-        rays = torch.einsum("bij,bpj->bpi", A.to(depth.dtype), uv1)  # (B, P, 3)
-        b = b.to(depth.dtype)
+        rays, b = _reference_rays(ref, src, depth.dtype, at)  # (B, P, 3), (B, 3)
         for p0 in range(0, P, chunk):
             p1 = min(P, p0 + chunk)
             pix, front = _project_rays(depth[:, :, None, p0:p1], rays[:, None, p0:p1], b)

@@ -87,9 +87,9 @@ class CVPConfig:
             scored on the 2 best-matching source views), against the foreground fattening at
             object boundaries that no residual search can undo. ``"select"`` keeps a level's
             features of all views at once (memory grows with V by ``V F H W`` floats) and
-            costs ~1.5 s per 640x480 view on 2 cores; on 10 held-out synthetic scenes at
-            640x480 it cuts the mean depth error of the bundled weights from 3.61 to
-            2.15 mm (see ``cvptools/weights/README.md``).
+            costs ~1 s per 640x480 view on 2 cores, propagation passes included; on 10
+            held-out synthetic scenes at 640x480 it cuts the mean depth error of the bundled
+            weights from 2.94 to 1.84 mm (see ``cvptools/weights/README.md``).
         propagation_passes: with ``"select"``, passes of the same selection run at each
             refined level on that level's own depth estimate (factor 1, radius 2), each moving
             a blurred boundary up to 2 px towards the better match (3). The level's output
