@@ -1,13 +1,25 @@
 """Process-wide runtime settings for CPU inference.
 
-glibc's ``malloc`` raises its mmap threshold each time a large block is freed (up to 32 MiB),
-so after the first few tensors, volume-sized buffers come from the heap and stay mapped when
-freed: the resident memory of a long inference grows well above what one view needs.
-:func:`tune_cpu_allocator` fixes the threshold instead, so every buffer of at least a few MiB
-is mapped on allocation and returned to the system when freed, while smaller ones are still
-recycled from the heap. Measured with ``benchmarks/forward.py`` (640x480, 5 views, fp32,
-2 cores): peak RSS 0.92 -> 0.83 GiB and slightly faster (fewer page faults than the default,
-which reuses nothing from mmapped blocks). The ``cvptools`` command line calls it at start.
+A forward pass allocates and frees gigabytes of tensors (every conv output, every tile):
+4.4 GB per 640x480 / 5-view forward, 27 GB at 1600x1184. Where those come from matters:
+
+- glibc's default raises its mmap threshold each time a large block is freed (up to 32 MiB),
+  so buffers above that are mapped and unmapped while smaller ones stay resident: peak RSS
+  0.92 GiB at 640x480 (session 2).
+- A fixed mmap threshold (8 MiB, what sessions 2-5 used) returns every large block to the
+  system on free, and the next allocation faults its pages in again, zero-filled by the
+  kernel: 1.1 million page faults and ~2.5 s of system CPU time per 640x480 forward, ~15 s
+  per 1600x1184 forward.
+
+:func:`tune_cpu_allocator` by default maps nothing (``M_MMAP_MAX = 0``) and lets the heap
+keep up to 1 GiB of free memory at its top, so every buffer is recycled from the heap: no
+page faults once the heap has grown to the working set. Measured with
+``benchmarks/forward.py`` (fp32, 5 views, 2 cores): 640x480 5.8 s, 0.84 GiB peak RSS, 0 page
+faults per forward (the 8 MiB threshold: 6.4-8 s, 0.79 GiB, 1.1 M); 1600x1184 39.3 s,
+3.42 GiB (46-48 s, 3.06 GiB). The price is heap fragmentation (+0.05 GiB at 640x480,
++0.36 GiB at 1600x1184) and memory that stays resident after the work. A fixed
+``mmap_threshold`` (e.g. 16 MiB) keeps the lower peak and unmaps large buffers when freed.
+The ``cvptools`` command line calls it at start with the defaults.
 
 It changes the whole process, so the library never calls it on import: a program embedding
 cvptools layers calls it once if it wants the same behaviour.
@@ -19,31 +31,42 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["DEFAULT_MMAP_THRESHOLD", "tune_cpu_allocator"]
+__all__ = ["DEFAULT_TRIM_THRESHOLD", "tune_cpu_allocator"]
 
-#: Blocks of at least this many bytes are mmapped (and unmapped when freed): 8 MiB.
-DEFAULT_MMAP_THRESHOLD = 8 << 20
+#: Free memory at the top of the heap beyond this many bytes goes back to the system: 1 GiB.
+DEFAULT_TRIM_THRESHOLD = 1 << 30
 
-_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number
-_applied: int | None = None
+# glibc's mallopt parameter numbers, and its default M_MMAP_MAX.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
+_GLIBC_MMAP_MAX = 65536
+_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_MAX_")
+_applied: tuple[int | None, int] | None = None
 
 
-def tune_cpu_allocator(mmap_threshold: int = DEFAULT_MMAP_THRESHOLD) -> bool:
-    """Fix glibc's mmap threshold so freed large tensors go back to the system.
+def tune_cpu_allocator(
+    mmap_threshold: int | None = None,
+    trim_threshold: int = DEFAULT_TRIM_THRESHOLD,
+) -> bool:
+    """Make glibc recycle freed tensors instead of faulting fresh pages in (module doc).
 
     Does nothing (returns False) where the C library is not glibc (macOS, Windows, musl) or
-    when the user already set ``MALLOC_MMAP_THRESHOLD_`` in the environment (their choice
-    wins). Calling it again with the same value is a no-op.
+    when the user already set ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
+    ``MALLOC_MMAP_MAX_`` in the environment (their choice wins). Calling it again with the
+    same values is a no-op.
 
     Args:
-        mmap_threshold: bytes; allocations at least this large are mmapped. Between 4096 and
-            32 MiB (glibc's limit).
+        mmap_threshold: ``None`` (default): never mmap, every block is recycled from the
+            heap. Else bytes, between 4096 and 32 MiB (glibc's limit): allocations at least
+            this large are mmapped, i.e. returned to the system when freed (lower peak
+            memory, page faults on every large allocation).
+        trim_threshold: bytes of free memory the heap keeps at its top before shrinking
+            (>= 0).
 
     Returns:
-        True when the threshold is in effect.
+        True when the settings are in effect.
 
     Raises:
-        ValueError: ``mmap_threshold`` outside [4096, 32 MiB].
+        ValueError: ``mmap_threshold`` outside [4096, 32 MiB] or ``trim_threshold`` < 0.
 
     Example:
         >>> from cvptools.runtime import tune_cpu_allocator
@@ -51,12 +74,15 @@ def tune_cpu_allocator(mmap_threshold: int = DEFAULT_MMAP_THRESHOLD) -> bool:
         True
     """
     global _applied
-    if not 4096 <= int(mmap_threshold) <= 32 << 20:
-        raise ValueError(f"mmap_threshold must be in [4096, {32 << 20}] bytes, "
+    if mmap_threshold is not None and not 4096 <= int(mmap_threshold) <= 32 << 20:
+        raise ValueError(f"mmap_threshold must be None or in [4096, {32 << 20}] bytes, "
                          f"got {mmap_threshold}")
-    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+    if int(trim_threshold) < 0:
+        raise ValueError(f"trim_threshold must be >= 0 bytes, got {trim_threshold}")
+    if any(name in os.environ for name in _ENV):
         return False
-    if _applied == int(mmap_threshold):
+    want = (None if mmap_threshold is None else int(mmap_threshold), int(trim_threshold))
+    if _applied == want:
         return True
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -66,7 +92,12 @@ def tune_cpu_allocator(mmap_threshold: int = DEFAULT_MMAP_THRESHOLD) -> bool:
     except (OSError, AttributeError):
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    if mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold)) != 1:
+    settings = [(_M_TRIM_THRESHOLD, min(want[1], 2**31 - 1))]
+    if want[0] is None:
+        settings.append((_M_MMAP_MAX, 0))
+    else:
+        settings += [(_M_MMAP_MAX, _GLIBC_MMAP_MAX), (_M_MMAP_THRESHOLD, want[0])]
+    if not all(mallopt(param, value) == 1 for param, value in settings):
         return False
-    _applied = int(mmap_threshold)
+    _applied = want
     return True

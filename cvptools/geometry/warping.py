@@ -132,6 +132,26 @@ def _reference_rays(
     return torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[at]), b
 
 
+def _normalized_reference_rays(
+    ref: Camera, src: Camera, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_reference_rays` followed by ``N``, the map from source pixels to
+    ``grid_sample``'s normalised coordinates (``align_corners=True``):
+    ``N = [[2 / (W_s - 1), 0, -1], [0, 2 / (H_s - 1), -1], [0, 0, 1]]``.
+
+    Projecting with these rays gives normalised coordinates directly, inside ``[-1, 1]^2``
+    exactly where the pixel is inside ``[0, W_s - 1] x [0, H_s - 1]`` (up to rounding); the
+    last entry is still the source depth. Needs ``H_s, W_s >= 2``.
+    """
+    Hs, Ws = src.image_size
+    rays, b = _reference_rays(ref, src, dtype)
+    N = torch.tensor(
+        [[2.0 / (Ws - 1), 0.0, -1.0], [0.0, 2.0 / (Hs - 1), -1.0], [0.0, 0.0, 1.0]],
+        dtype=dtype, device=rays.device,
+    )
+    return rays @ N.T, b @ N.T
+
+
 def _project_rays(
     depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,10 +10,11 @@ from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 from cvptools._validation import check_batch, check_shape
-from cvptools.geometry.camera import Camera
+from cvptools.geometry.camera import DEPTH_EPS, Camera
 from cvptools.geometry.warping import (
     _check_hypotheses,
     _inside_source,
+    _normalized_reference_rays,
     _project_rays,
     _reference_rays,
     warp_to_reference,
@@ -40,13 +41,17 @@ def _variance_no_grad(
     srcs: Camera,
     depth_hypotheses: torch.Tensor,
 ) -> torch.Tensor:
-    """Inference form of :func:`variance_cost_volume`, bit-identical to it (tested).
+    """Inference form of :func:`variance_cost_volume`, equal to it up to float rounding
+    (tested to 1e-6).
 
-    The same arithmetic as :func:`~cvptools.geometry.warp_to_reference` plus the running
-    sums, reordered: per source view, blocks of reference rows are projected, sampled and
+    The arithmetic of :func:`~cvptools.geometry.warp_to_reference` plus the running sums,
+    reordered: per source view, blocks of reference rows are projected, sampled and
     accumulated while they are in the cache, and the last view turns each block into its
-    variance at once. Invalid samples get a grid point far outside the image, so
-    ``grid_sample`` returns exact zeros and no volume-sized mask product is needed.
+    variance at once. The rays are premultiplied by the pixel-to-grid normalisation, so a
+    block projects straight to ``grid_sample`` coordinates and the inside test is
+    ``max(|x|, |y|) <= 1`` (5 tensor ops a block instead of 17, ~1 ms less per 2**16
+    samples). Invalid samples get a grid point far outside the image, so ``grid_sample``
+    returns exact zeros and no volume-sized mask product is needed.
     """
     B, C, H, W = ref_features.shape
     ref_features = ref_features.contiguous()  # once, not per block, whatever its layout
@@ -66,16 +71,28 @@ def _variance_no_grad(
         feat = feat.contiguous(memory_format=torch.channels_last)
         src = srcs.view(i)
         Hs, Ws = src.image_size
-        rays, b = _reference_rays(ref, src, d_all.dtype)
         far_outside = Ws > 1 and Hs > 1  # else every grid point samples the one row/column
+        if far_outside:  # project straight to grid_sample's normalised coordinates
+            rays, b = _normalized_reference_rays(ref, src, d_all.dtype)
+            b = b[:, None, None, None, :]
+        else:
+            rays, b = _reference_rays(ref, src, d_all.dtype)
         for r0 in range(0, H, rows):
             r1 = min(H, r0 + rows)
-            pix, front = _project_rays(d_all[:, :, r0:r1], rays[:, r0:r1], b)
-            valid = _inside_source(pix, front, Hs, Ws)
-            norm = normalize_pixel_coordinates(pix, Hs, Ws).to(feat.dtype)
             if far_outside:
+                x = torch.addcmul(b, d_all[:, :, r0:r1].unsqueeze(-1), rays[:, None, r0:r1])
+                z = x[..., 2]
+                norm = x[..., :2] / z.unsqueeze(-1)
+                del x
+                valid = (norm.abs().amax(-1) <= 1) & (z > DEPTH_EPS)
                 norm.masked_fill_(~valid.unsqueeze(-1), _OUTSIDE)
-            del pix, front
+                norm = norm.to(feat.dtype)
+                del z
+            else:
+                pix, front = _project_rays(d_all[:, :, r0:r1], rays[:, r0:r1], b)
+                valid = _inside_source(pix, front, Hs, Ws)
+                norm = normalize_pixel_coordinates(pix, Hs, Ws).to(feat.dtype)
+                del pix, front
             warped = F.grid_sample(
                 feat, norm.reshape(B, -1, W, 2), mode="bilinear", padding_mode="zeros",
                 align_corners=True,
@@ -85,19 +102,26 @@ def _variance_no_grad(
             if not far_outside:
                 warped = warped * seen
             t, q, c = (a[:, :, :, r0:r1] for a in (total, out, count))
+            last = i == N - 1
             if i == 0:  # the reference is counted once, with the first view
                 rf = ref_features[:, :, None, r0:r1]
                 torch.add(warped, rf, out=t)
                 torch.addcmul(rf * rf, warped, warped, out=q)
                 del rf
                 torch.add(seen, 1, out=c)
-            else:
+                if last:
+                    mean, inv = t, c.reciprocal()
+            elif not last:
                 t.add_(warped)
                 q.addcmul_(warped, warped)
                 c.add_(seen)
-            if i == N - 1:  # E[f^2] - E[f]^2, clamping rounding below zero
-                t.div_(c)
-                q.div_(c).addcmul_(t, t, value=-1).clamp_min_(0)
+            else:  # the sums are finished in the block's own buffers: total is not written
+                q.addcmul_(warped, warped)
+                mean, inv = warped.add_(t), seen.add_(c).reciprocal_()
+            if last:  # E[f^2] - E[f]^2, clamping rounding below zero
+                mean.mul_(inv)
+                q.mul_(inv).addcmul_(mean, mean, value=-1).clamp_min_(0)
+                del mean, inv
             del warped, seen, valid
         del feat
     return out

@@ -187,25 +187,42 @@ def _cost_setup():
 
 
 @pytest.mark.parametrize("chunk", [1, 2 * 5 * 8 * 2, 2 * 5 * 8 * 4 + 7, 10**6])
-def test_blocked_lazy_cost_volume_is_bit_identical(monkeypatch, chunk):
-    """The inference path (row blocks, far-outside grid points for invalid samples, variance
-    finished per block) equals the autograd path bit for bit: blocks of 1, 2 and 4 rows (the
-    last one short) and the whole image."""
+def test_blocked_lazy_cost_volume_matches_autograd_path(monkeypatch, chunk):
+    """The inference path (row blocks, rays premultiplied by the grid normalisation,
+    far-outside grid points for invalid samples, variance finished per block) equals the
+    autograd path to float64 rounding, and the same bits whatever the block size: blocks of
+    1, 2 and 4 rows (the last one short) and the whole image."""
     ref, srcs, ref_f, src_f, hyp = _cost_setup()
     whole = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)  # autograd on
     whole_planes = variance_cost_volume(ref_f, src_f, ref, srcs, hyp[:, :, 0, 0])
     _, valid = warp_to_reference(src_f[:, 1], ref, srcs.view(1), hyp)
     assert 0.2 < float(valid.double().mean()) < 0.95  # samples fall outside: masking matters
+    with torch.no_grad():
+        one_block = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
     monkeypatch.setattr(cost_volume_module, "WARP_CHUNK_SAMPLES", chunk)
     with torch.no_grad():
         blocked = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
         lazy = variance_cost_volume(ref_f, (src_f[:, i] for i in range(3)), ref, srcs, hyp)
         planes = variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs, hyp[:, :, 0, 0])
         one = variance_cost_volume(ref_f, src_f[:, :1], ref, srcs[:, :1], hyp)
-    assert torch.equal(blocked, whole) and torch.equal(lazy, whole)
-    assert torch.equal(planes, whole_planes)
+    assert torch.equal(blocked, one_block) and torch.equal(lazy, one_block)
+    close = dict(rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(blocked, whole, **close)
+    torch.testing.assert_close(planes, whole_planes, **close)
     one_grad = variance_cost_volume(ref_f, src_f[:, :1], ref, srcs[:, :1], hyp)
-    assert torch.equal(one, one_grad)
+    torch.testing.assert_close(one, one_grad, **close)
+
+
+def test_blocked_cost_volume_float32_matches_autograd_path():
+    """In float32 (the network's dtype) the normalised projection agrees with the autograd
+    path's pixel-space projection to float32 rounding, masks included."""
+    ref, srcs, ref_f, src_f, hyp = _cost_setup()
+    ref, srcs = ref.to(torch.float32), srcs.to(torch.float32)
+    ref_f, src_f, hyp = ref_f.float(), src_f.float(), hyp.float()
+    want = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+    with torch.no_grad():
+        got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+    torch.testing.assert_close(got, want.detach(), rtol=1e-5, atol=1e-6)
 
 
 def test_blocked_cost_volume_single_row_source_images():
@@ -334,3 +351,4 @@ def test_feature_net_returns_the_requested_memory_format():
             torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
     plain = net.train()(x, memory_format=torch.channels_last)  # autograd / training path
     assert plain.is_contiguous(memory_format=torch.channels_last)
+
