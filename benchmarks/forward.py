@@ -240,10 +240,10 @@ def worker(spec: dict) -> dict:
             pass
         else:
             tune_cpu_allocator()
-    elif spec.get("allocator") == "unmap":
+    elif spec.get("allocator") == "recycle":
         from cvptools.runtime import tune_cpu_allocator
 
-        tune_cpu_allocator(mmap_threshold=16 << 20)
+        tune_cpu_allocator(mmap_threshold=None)
     width, height, views, levels = CASES[spec["case"]]
     torch.manual_seed(0)
     cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL,
@@ -412,10 +412,11 @@ def main(argv=None) -> int:
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
                    help="force channels-last convolutions on/off (default: the library's)")
     p.add_argument("--threads", type=int, default=2, help="torch / OpenMP threads (cores)")
-    p.add_argument("--allocator", choices=("tuned", "unmap", "default"), default="tuned",
+    p.add_argument("--allocator", choices=("tuned", "recycle", "default"), default="tuned",
                    help="tuned: cvptools.runtime.tune_cpu_allocator() in each worker, as the "
-                        "cvptools CLI does (nothing mmapped: freed buffers are recycled); "
-                        "unmap: tune_cpu_allocator(mmap_threshold=16 MiB); default: glibc's")
+                        "cvptools CLI does (16 MiB mmap threshold, 1 GiB trim threshold); "
+                        "recycle: tune_cpu_allocator(mmap_threshold=None) (nothing mmapped); "
+                        "default: glibc's")
     p.add_argument("--compare-to", metavar="DIR", default=None,
                    help="another source tree holding cvptools/ (e.g. an export of git HEAD): "
                         "each case also runs with it, and speed / memory ratios are printed")

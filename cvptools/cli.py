@@ -64,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     from cvptools.runtime import tune_cpu_allocator
 
-    tune_cpu_allocator()  # freed tensors are recycled, not faulted in again (see runtime)
+    tune_cpu_allocator()  # fewer page faults, bounded resident memory (see runtime)
     try:
         return int(args.func(args) or 0)
     except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:

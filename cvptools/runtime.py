@@ -4,21 +4,23 @@ A forward pass allocates and frees gigabytes of tensors (every conv output, ever
 4.4 GB per 640x480 / 5-view forward, 27 GB at 1600x1184. Where those come from matters:
 
 - glibc's default raises its mmap threshold each time a large block is freed (up to 32 MiB),
-  so buffers above that are mapped and unmapped while smaller ones stay resident: peak RSS
-  0.92 GiB at 640x480 (session 2).
-- A fixed mmap threshold (8 MiB, what sessions 2-5 used) returns every large block to the
+  so resident memory grows well above what one view needs (peak RSS 0.92 GiB at 640x480).
+- A fixed 8 MiB mmap threshold (sessions 2-5) returns every block of 8 MiB or more to the
   system on free, and the next allocation faults its pages in again, zero-filled by the
-  kernel: 1.1 million page faults and ~2.5 s of system CPU time per 640x480 forward, ~15 s
-  per 1600x1184 forward.
+  kernel: 1.1 million page faults and ~2.5 s of system CPU time per 640x480 forward, 6.7
+  million and ~15 s per 1600x1184 forward. The heap's default trim threshold (128 KiB)
+  also gives back, and faults in again, the smaller blocks between tiles.
 
-:func:`tune_cpu_allocator` by default maps nothing (``M_MMAP_MAX = 0``) and lets the heap
-keep up to 1 GiB of free memory at its top, so every buffer is recycled from the heap: no
-page faults once the heap has grown to the working set. Measured with
-``benchmarks/forward.py`` (fp32, 5 views, 2 cores): 640x480 5.8 s, 0.84 GiB peak RSS, 0 page
-faults per forward (the 8 MiB threshold: 6.4-8 s, 0.79 GiB, 1.1 M); 1600x1184 39.3 s,
-3.42 GiB (46-48 s, 3.06 GiB). The price is heap fragmentation (+0.05 GiB at 640x480,
-+0.36 GiB at 1600x1184) and memory that stays resident after the work. A fixed
-``mmap_threshold`` (e.g. 16 MiB) keeps the lower peak and unmaps large buffers when freed.
+:func:`tune_cpu_allocator` by default fixes the mmap threshold at 16 MiB (the feature tiles'
+~15 MiB activations are recycled from the heap; volume-sized buffers are mapped and unmapped)
+and lets the heap keep up to 1 GiB of free memory at its top. Measured at 640x480 / 5 views,
+fp32, 2 cores: 0.29 M page faults and ~0.6 s system time per forward, peak RSS 0.80-0.84 GiB.
+
+``mmap_threshold=None`` maps nothing: every buffer is recycled from the heap and a forward
+takes no page faults once the heap has grown (1600x1184: 34.2 s against 41.9 s for the 8 MiB
+threshold, alternated in one run, 3.04 GiB peak). Heap fragmentation makes its peak memory
+vary from run to run (0.84-1.11 GiB at 640x480), so it is opt-in. Volume-sized inference
+buffers are mapped directly in either mode (:func:`cvptools.layers._fastconv.empty_mapped`).
 The ``cvptools`` command line calls it at start with the defaults.
 
 It changes the whole process, so the library never calls it on import: a program embedding
@@ -31,8 +33,10 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["DEFAULT_TRIM_THRESHOLD", "tune_cpu_allocator"]
+__all__ = ["DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "tune_cpu_allocator"]
 
+#: Blocks of at least this many bytes are mmapped (and unmapped when freed): 16 MiB.
+DEFAULT_MMAP_THRESHOLD = 16 << 20
 #: Free memory at the top of the heap beyond this many bytes goes back to the system: 1 GiB.
 DEFAULT_TRIM_THRESHOLD = 1 << 30
 
@@ -44,10 +48,10 @@ _applied: tuple[int | None, int] | None = None
 
 
 def tune_cpu_allocator(
-    mmap_threshold: int | None = None,
+    mmap_threshold: int | None = DEFAULT_MMAP_THRESHOLD,
     trim_threshold: int = DEFAULT_TRIM_THRESHOLD,
 ) -> bool:
-    """Make glibc recycle freed tensors instead of faulting fresh pages in (module doc).
+    """Set glibc's mmap and trim thresholds for inference-sized tensors (module doc).
 
     Does nothing (returns False) where the C library is not glibc (macOS, Windows, musl) or
     when the user already set ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
@@ -55,10 +59,10 @@ def tune_cpu_allocator(
     same values is a no-op.
 
     Args:
-        mmap_threshold: ``None`` (default): never mmap, every block is recycled from the
-            heap. Else bytes, between 4096 and 32 MiB (glibc's limit): allocations at least
-            this large are mmapped, i.e. returned to the system when freed (lower peak
-            memory, page faults on every large allocation).
+        mmap_threshold: bytes, between 4096 and 32 MiB (glibc's limit): allocations at
+            least this large are mmapped, i.e. returned to the system when freed. ``None``:
+            never mmap, every block is recycled from the heap (no page faults, fastest for
+            large images, peak memory varies with fragmentation).
         trim_threshold: bytes of free memory the heap keeps at its top before shrinking
             (>= 0).
 

@@ -21,10 +21,10 @@ from cvptools.runtime import tune_cpu_allocator
 PROBE = r"""
 import resource, sys, torch
 from cvptools.runtime import tune_cpu_allocator
-if sys.argv[1] == "unmap":
-    assert tune_cpu_allocator(mmap_threshold=16 << 20)
-if sys.argv[1] == "tuned":  # the default: nothing mmapped
+if sys.argv[1] == "tuned":  # the default: a 16 MiB threshold
     assert tune_cpu_allocator()
+if sys.argv[1] == "recycle":
+    assert tune_cpu_allocator(mmap_threshold=None)
 def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * 4096
@@ -64,14 +64,14 @@ GLIBC = pytest.mark.skipif(
 @GLIBC
 def test_freed_large_buffers_return_to_the_system_with_a_threshold():
     assert _probe("default")[0] > 16  # the default keeps the second buffer resident
-    retained, faults = _probe("unmap")
+    retained, faults = _probe("tuned")
     assert retained < 4
     assert faults > 4000  # 6144 pages of 4 KiB faulted in again, every time
 
 
 @GLIBC
-def test_default_tuning_recycles_pages_without_faults():
-    retained, faults = _probe("tuned")
+def test_recycle_mode_reuses_pages_without_faults():
+    retained, faults = _probe("recycle")
     assert retained > 16  # freed buffers stay resident, for the next allocation
     assert faults < 500
 

@@ -15,8 +15,11 @@ inference paths compute the same function (equal up to float rounding):
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import functools
 import math
+import mmap
 
 import torch
 import torch.nn.functional as F
@@ -98,6 +101,56 @@ def conv_transpose3d(
             _POINTWISE_BROKEN = True
     y = F.conv_transpose3d(x, weight, bias, stride, padding, output_padding)
     return _activate(y, act, 0.0)
+
+
+#: Inference buffers of at least this many bytes get their own anonymous memory map.
+DIRECT_MAP_BYTES = 64 << 20
+
+_PHYSICAL_ORDER = {  # logical dims in memory order, per layout
+    (4, torch.channels_last): (0, 2, 3, 1),
+    (5, torch.channels_last_3d): (0, 2, 3, 4, 1),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.gnu_get_libc_version  # noqa: B018  (glibc only)
+        fn = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+def _trim_heap() -> None:
+    fn = _malloc_trim()
+    if fn is not None:
+        fn(0)
+
+
+def empty_mapped(
+    shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str,
+    memory_format: torch.memory_format = torch.contiguous_format,
+) -> torch.Tensor:
+    """``torch.empty(shape, ...)``; on CPU, when large, backed by its own anonymous ``mmap``.
+
+    :func:`cvptools.runtime.tune_cpu_allocator` makes malloc recycle every freed block from
+    the heap. A buffer of hundreds of MiB there leaves a hole that later, smaller tensors
+    fragment (peak RSS 3.5-4.0 GiB at 1600x1184 instead of ~3.1). Mapped directly, it goes
+    back to the system as soon as the last tensor viewing it is freed, whatever the allocator
+    settings, for one page fault per 4 KiB on first touch.
+    """
+    shape = tuple(int(s) for s in shape)
+    order = _PHYSICAL_ORDER.get((len(shape), memory_format), tuple(range(len(shape))))
+    n = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
+    if torch.device(device).type != "cpu" or n < DIRECT_MAP_BYTES:
+        return torch.empty(shape, dtype=dtype, device=device, memory_format=memory_format)
+    _trim_heap()
+    flat = torch.frombuffer(mmap.mmap(-1, n), dtype=dtype)
+    physical = flat.view([shape[d] for d in order])
+    return physical.permute(*[order.index(d) for d in range(len(shape))])
 
 
 def fold_batchnorm(

@@ -19,6 +19,7 @@ from cvptools.geometry.warping import (
     _reference_rays,
     warp_to_reference,
 )
+from cvptools.layers._fastconv import empty_mapped
 
 __all__ = ["variance_cost_volume", "VarianceCostVolume", "WARP_CHUNK_SAMPLES"]
 
@@ -59,9 +60,10 @@ def _variance_no_grad(
     M = depth_hypotheses.shape[1]
     d_all = _check_hypotheses(depth_hypotheses, B, H, W)  # (B, M, H, W), planes broadcast
     dtype = ref_features.dtype
-    total = torch.empty(B, C, M, H, W, dtype=dtype, device=ref_features.device)
-    out = torch.empty_like(total)
-    count = torch.empty(B, 1, M, H, W, dtype=dtype, device=ref_features.device)
+    dev = ref_features.device
+    total = empty_mapped((B, C, M, H, W), dtype, dev)
+    out = empty_mapped((B, C, M, H, W), dtype, dev)
+    count = empty_mapped((B, 1, M, H, W), dtype, dev)
     rows = _rows_per_block(B, M, H, W)
     i = -1
     for feat in src_features:

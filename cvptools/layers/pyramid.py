@@ -173,8 +173,7 @@ class FeatureNet(nn.Module):
         budget = self.tile_pixels
         if budget is None or N * H * W <= budget:
             return run(images).contiguous(memory_format=out_format)
-        out = torch.empty(N, self.out_channels, H, W, dtype=dtype, device=images.device,
-                          memory_format=out_format)
+        out = fc.empty_mapped((N, self.out_channels, H, W), dtype, images.device, out_format)
         tile = fc.plan_tiles(H, W, 1, budget, len(params))
         if tile is None:  # whole images, as many per call as fit
             step = max(1, budget // (H * W))

@@ -352,3 +352,33 @@ def test_feature_net_returns_the_requested_memory_format():
     plain = net.train()(x, memory_format=torch.channels_last)  # autograd / training path
     assert plain.is_contiguous(memory_format=torch.channels_last)
 
+
+
+@pytest.mark.parametrize("fmt, shape", [
+    (torch.contiguous_format, (2, 3, 4, 5, 6)),
+    (torch.channels_last, (2, 3, 5, 7)),
+    (torch.channels_last_3d, (2, 3, 4, 5, 6)),
+])
+def test_empty_mapped_buffers_have_the_layout_asked_for(monkeypatch, fmt, shape):
+    monkeypatch.setattr(fc, "DIRECT_MAP_BYTES", 0)  # every buffer mapped
+    t = fc.empty_mapped(shape, torch.float32, "cpu", fmt)
+    assert t.shape == shape and t.dtype == torch.float32
+    assert t.is_contiguous(memory_format=fmt)
+    t.copy_(torch.arange(t.numel(), dtype=torch.float32).view(shape))
+    assert float(t.sum()) == t.numel() * (t.numel() - 1) / 2
+
+
+def test_direct_mapped_buffers_give_the_same_inference(monkeypatch):
+    """Feature maps and cost volumes in their own memory maps: the same bits."""
+    torch.manual_seed(0)
+    net = FeatureNet().eval()
+    x = torch.rand(2, 3, 40, 52)
+    ref, srcs, ref_f, src_f, hyp = _cost_setup()
+    with torch.no_grad():
+        net.tile_pixels = 600
+        want_f = net(x, memory_format=torch.channels_last)
+        want_v = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+        monkeypatch.setattr(fc, "DIRECT_MAP_BYTES", 0)
+        got_f = net(x, memory_format=torch.channels_last)
+        got_v = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
+    assert torch.equal(got_f, want_f) and torch.equal(got_v, want_v)
