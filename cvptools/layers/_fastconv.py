@@ -153,6 +153,59 @@ def empty_mapped(
     return physical.permute(*[order.index(d) for d in range(len(shape))])
 
 
+#: Output depth slices per 2D conv of :func:`single_output_conv3d`.
+BANDED_DEPTH_CHUNK = 8
+#: Bytes of input per 2D conv of :func:`single_output_conv3d` (rows are blocked to fit).
+BANDED_SLAB_BYTES = 8 << 20
+
+
+def single_output_conv3d(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+) -> torch.Tensor:
+    """``conv3d(x, weight, bias, padding=1)[:, 0]`` for a one-output 3x3x3 kernel: ``(B, D, H, W)``.
+
+    oneDNN's float32 kernels vectorise over output channels, so one output channel runs at
+    12-17 GFLOP/s (the regulariser's last layer: ~0.12 s of a 640x480 forward, ~1.5 s at
+    1600x1184). Here depth is folded into channels: output slices ``[d0, d1)`` are one 2D
+    conv over the input slices ``[d0 - 1, d1 + 1)`` (``n_in C`` channels, ``channels_last``)
+    with a banded ``(n_out, n_in C, 3, 3)`` kernel, slice ``i`` feeding output ``o`` through
+    depth tap ``i - o + 1``. That is ``(n_out + 2) / 3`` times the work at the 2D kernels'
+    rate. Other dtypes (bf16 runs well as it is) and shapes take :func:`conv`.
+    """
+    B, C, D, H, W = x.shape
+    if not (
+        x.dtype == torch.float32 and _use_onednn(x) and tuple(weight.shape) == (1, C, 3, 3, 3)
+    ):
+        return conv(x, weight, bias)[:, 0]
+    out = torch.empty(B, D, H, W, dtype=x.dtype, device=x.device)
+    x_hwdc = x.permute(0, 3, 4, 2, 1)  # (B, H, W, D, C): one copy per slab below
+    w = weight[0].to(x.dtype)  # (C, 3, 3, 3): channel, depth tap, row, column
+    for d0 in range(0, D, BANDED_DEPTH_CHUNK):
+        d1 = min(D, d0 + BANDED_DEPTH_CHUNK)
+        s0, s1 = max(0, d0 - 1), min(D, d1 + 1)
+        n_out, n_in = d1 - d0, s1 - s0
+        band = torch.zeros(n_out, n_in, C, 3, 3, dtype=x.dtype, device=x.device)
+        for o in range(n_out):
+            for tap in range(3):
+                i = d0 + o - 1 + tap - s0
+                if 0 <= i < n_in:
+                    band[o, i] = w[:, tap]
+        band = band.view(n_out, n_in * C, 3, 3).contiguous(memory_format=torch.channels_last)
+        b = None if bias is None else bias.to(x.dtype).expand(n_out).contiguous()
+        # Row blocks of ~BANDED_SLAB_BYTES, each with a one-row halo: the slab copies stay
+        # small enough for the heap to recycle them (no page faults, see cvptools.runtime).
+        rows = max(1, BANDED_SLAB_BYTES // (B * W * n_in * C * x.element_size()) - 2)
+        for r0 in range(0, H, rows):
+            r1 = min(H, r0 + rows)
+            h0, h1 = max(0, r0 - 1), min(H, r1 + 1)
+            slab = torch.empty(B, h1 - h0, W, n_in, C, dtype=x.dtype, device=x.device)
+            slab.copy_(x_hwdc[:, h0:h1, :, s0:s1])
+            y = conv(slab.view(B, h1 - h0, W, n_in * C).permute(0, 3, 1, 2), band, b)
+            out[:, d0:d1, r0:r1] = y[:, :, r0 - h0:r1 - h0]
+            del slab, y
+    return out
+
+
 def fold_batchnorm(
     weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.modules.batchnorm._BatchNorm,
     out_dim: int = 0,

@@ -226,7 +226,7 @@ class CostRegularization3D(nn.Module):
         del c2
         y = block("conv6", y).add_(c0)
         del c0
-        return fc.conv(y, *prob0)[:, 0]
+        return fc.single_output_conv3d(y, *prob0)
 
     def forward_volume_stats(self, cost: torch.Tensor) -> torch.Tensor:
         """Inference logits with every BatchNorm using each sample's own statistics.

@@ -382,3 +382,35 @@ def test_direct_mapped_buffers_give_the_same_inference(monkeypatch):
         got_f = net(x, memory_format=torch.channels_last)
         got_v = variance_cost_volume(ref_f, src_f, ref, srcs, hyp)
     assert torch.equal(got_f, want_f) and torch.equal(got_v, want_v)
+
+
+@pytest.mark.parametrize("depth", [2, 7, 8, 9, 17, 48])
+@pytest.mark.parametrize("with_bias", [True, False])
+def test_single_output_conv3d_equals_conv3d(depth, with_bias, monkeypatch):
+    """The banded 2D form of the regulariser's last layer equals a float64 conv3d: one
+    chunk, a chunk plus one slice, several chunks (first and last clipped at the volume's
+    ends), in row blocks with halos, in channels_last_3d and contiguous inputs."""
+    monkeypatch.setattr(fc, "BANDED_DEPTH_CHUNK", 4)
+    monkeypatch.setattr(fc, "BANDED_SLAB_BYTES", 2 * 10 * 6 * 16 * 4 * 3)  # 1-3 row blocks
+    g = torch.Generator().manual_seed(depth)
+    x = torch.randn(2, 16, depth, 6, 10, generator=g)
+    w = torch.randn(1, 16, 3, 3, 3, generator=g)
+    b = torch.randn(1, generator=g) if with_bias else None
+    want = torch.nn.functional.conv3d(
+        x.double(), w.double(), None if b is None else b.double(), padding=1
+    )[:, 0]
+    for layout in (torch.channels_last_3d, torch.contiguous_format):
+        got = fc.single_output_conv3d(x.contiguous(memory_format=layout), w, b)
+        assert got.shape == (2, depth, 6, 10) and got.dtype == torch.float32
+        torch.testing.assert_close(got.double(), want, rtol=0, atol=1e-5 * float(want.abs().max()))
+
+
+def test_single_output_conv3d_falls_back_for_other_dtypes_and_shapes():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 4, 5, 6, 7, generator=g, dtype=torch.float64)
+    w = torch.randn(1, 4, 3, 3, 3, generator=g, dtype=torch.float64)
+    want = torch.nn.functional.conv3d(x, w, None, padding=1)[:, 0]
+    torch.testing.assert_close(fc.single_output_conv3d(x, w, None), want)
+    w2 = torch.randn(2, 4, 3, 3, 3, generator=g)  # two outputs: not this function's shape
+    want2 = torch.nn.functional.conv3d(x.float(), w2, None, padding=1)[:, 0]
+    torch.testing.assert_close(fc.single_output_conv3d(x.float(), w2, None), want2)
