@@ -49,7 +49,17 @@ def main() -> None:
     p.add_argument("--edge-jump", type=float, default=10.0,
                    help="GT depth range (mm) within a band window that counts as a discontinuity")
     p.add_argument("--json", default=None, help="write the per-scene and pooled table here")
+    p.add_argument("--allocator", default="tuned", choices=("tuned", "default"),
+                   help="tuned: cvptools.runtime.tune_cpu_allocator(), as the cvptools command "
+                        "line does; default: glibc's own")
     args = p.parse_args()
+    if args.allocator == "tuned":
+        try:  # absent from trees older than session 2
+            from cvptools.runtime import tune_cpu_allocator
+        except ImportError:
+            pass
+        else:
+            tune_cpu_allocator()
     w, h = (int(x) for x in args.size.split("x"))
     levels = args.levels if args.levels == "auto" else int(args.levels)
     overrides = dict(levels=levels, coarse_planes=args.planes, precision=args.precision)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 
 __all__ = ["DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "tune_cpu_allocator"]
@@ -88,13 +89,10 @@ def tune_cpu_allocator(
     want = (None if mmap_threshold is None else int(mmap_threshold), int(trim_threshold))
     if _applied == want:
         return True
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-        # glibc only: other C libraries lack gnu_get_libc_version
-        libc.gnu_get_libc_version  # noqa: B018
-    except (OSError, AttributeError):
+    libc = _glibc()
+    if libc is None:
         return False
+    mallopt = libc.mallopt
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     settings = [(_M_TRIM_THRESHOLD, min(want[1], 2**31 - 1))]
     if want[0] is None:
@@ -105,3 +103,23 @@ def tune_cpu_allocator(
         return False
     _applied = want
     return True
+
+
+@functools.lru_cache(maxsize=1)
+def _glibc() -> ctypes.CDLL | None:
+    """The C library when it is glibc (it has ``mallopt`` and ``malloc_trim``), else None."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.gnu_get_libc_version  # noqa: B018  (other C libraries lack it)
+        libc.mallopt  # noqa: B018
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def _trim_heap() -> None:
+    """Give the heap's free pages back to the system (glibc ``malloc_trim(0)``; else no-op)."""
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)

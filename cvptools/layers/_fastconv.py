@@ -15,8 +15,6 @@ inference paths compute the same function (equal up to float rounding):
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import functools
 import math
 import mmap
@@ -24,6 +22,8 @@ import mmap
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from cvptools.runtime import _trim_heap
 
 __all__: list[str] = []
 
@@ -112,35 +112,19 @@ _PHYSICAL_ORDER = {  # logical dims in memory order, per layout
 }
 
 
-@functools.lru_cache(maxsize=1)
-def _malloc_trim():
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.gnu_get_libc_version  # noqa: B018  (glibc only)
-        fn = libc.malloc_trim
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
-    return fn
-
-
-def _trim_heap() -> None:
-    fn = _malloc_trim()
-    if fn is not None:
-        fn(0)
-
-
 def empty_mapped(
     shape: tuple[int, ...], dtype: torch.dtype, device: torch.device | str,
     memory_format: torch.memory_format = torch.contiguous_format,
 ) -> torch.Tensor:
     """``torch.empty(shape, ...)``; on CPU, when large, backed by its own anonymous ``mmap``.
 
-    :func:`cvptools.runtime.tune_cpu_allocator` makes malloc recycle every freed block from
-    the heap. A buffer of hundreds of MiB there leaves a hole that later, smaller tensors
-    fragment (peak RSS 3.5-4.0 GiB at 1600x1184 instead of ~3.1). Mapped directly, it goes
+    With ``tune_cpu_allocator(mmap_threshold=None)`` malloc recycles every freed block from
+    the heap, and a buffer of hundreds of MiB there leaves a hole that later, smaller tensors
+    fragment (peak RSS 3.5-4.0 GiB at 1600x1184 instead of ~3.05). Mapped directly, it goes
     back to the system as soon as the last tensor viewing it is freed, whatever the allocator
-    settings, for one page fault per 4 KiB on first touch.
+    settings, for one page fault per 4 KiB on first touch. The heap's free pages are given
+    back first (:func:`cvptools.runtime._trim_heap`), so the mapping does not pile on top of
+    memory the heap holds idle.
     """
     shape = tuple(int(s) for s in shape)
     order = _PHYSICAL_ORDER.get((len(shape), memory_format), tuple(range(len(shape))))

@@ -177,8 +177,9 @@ def variance_cost_volume(
     it is needed), so only one source view's features need to exist at a time. With autograd
     off, each view is warped and accumulated in blocks of reference rows (about
     :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the CPU cache) and the last
-    view finishes each block's variance at once: the same values bit for bit, with the
-    temporary memory bounded by one block and ~2.5x less time at 640x480.
+    view finishes each block's variance at once: the same values up to float rounding (the
+    projection goes straight to normalised grid coordinates), with the temporary memory
+    bounded by one block and ~3x less time at 640x480.
 
     Args:
         ref_features: ``(B, C, H, W)`` reference features.
