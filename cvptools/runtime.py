@@ -92,14 +92,12 @@ def tune_cpu_allocator(
     libc = _glibc()
     if libc is None:
         return False
-    mallopt = libc.mallopt
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     settings = [(_M_TRIM_THRESHOLD, min(want[1], 2**31 - 1))]
     if want[0] is None:
         settings.append((_M_MMAP_MAX, 0))
     else:
         settings += [(_M_MMAP_MAX, _GLIBC_MMAP_MAX), (_M_MMAP_THRESHOLD, want[0])]
-    if not all(mallopt(param, value) == 1 for param, value in settings):
+    if not all(libc.mallopt(param, value) == 1 for param, value in settings):
         return False
     _applied = want
     return True
@@ -111,7 +109,7 @@ def _glibc() -> ctypes.CDLL | None:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         libc.gnu_get_libc_version  # noqa: B018  (other C libraries lack it)
-        libc.mallopt  # noqa: B018
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
         libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
     except (OSError, AttributeError):
         return None

@@ -152,6 +152,19 @@ def _normalized_reference_rays(
     return rays @ N.T, b @ N.T
 
 
+def _project_to_grid(
+    depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``grid_sample`` coordinates ``(B, M, h, w, 2)`` and validity ``(B, M, h, w)`` of depths
+    ``(B, M, h, w)`` along rays ``(B, h, w, 3)`` / ``(B, 3)`` from
+    :func:`_normalized_reference_rays`: valid where in front of the source camera and inside
+    ``[-1, 1]^2`` (the source image); invalid points get finite or non-finite garbage."""
+    x = torch.addcmul(b[:, None, None, None, :], depth.unsqueeze(-1), rays.unsqueeze(1))
+    z = x[..., 2]
+    grid = x[..., :2] / z.unsqueeze(-1)
+    return grid, (grid.abs().amax(-1) <= 1) & (z > DEPTH_EPS)
+
+
 def _project_rays(
     depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,12 +10,13 @@ from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 from cvptools._validation import check_batch, check_shape
-from cvptools.geometry.camera import DEPTH_EPS, Camera
+from cvptools.geometry.camera import Camera
 from cvptools.geometry.warping import (
     _check_hypotheses,
     _inside_source,
     _normalized_reference_rays,
     _project_rays,
+    _project_to_grid,
     _reference_rays,
     warp_to_reference,
 )
@@ -43,7 +44,7 @@ def _variance_no_grad(
     depth_hypotheses: torch.Tensor,
 ) -> torch.Tensor:
     """Inference form of :func:`variance_cost_volume`, equal to it up to float rounding
-    (tested to 1e-6).
+    (tested: 1e-12 relative in float64, 1e-5 in float32).
 
     The arithmetic of :func:`~cvptools.geometry.warp_to_reference` plus the running sums,
     reordered: per source view, blocks of reference rows are projected, sampled and
@@ -76,20 +77,13 @@ def _variance_no_grad(
         far_outside = Ws > 1 and Hs > 1  # else every grid point samples the one row/column
         if far_outside:  # project straight to grid_sample's normalised coordinates
             rays, b = _normalized_reference_rays(ref, src, d_all.dtype)
-            b = b[:, None, None, None, :]
         else:
             rays, b = _reference_rays(ref, src, d_all.dtype)
         for r0 in range(0, H, rows):
             r1 = min(H, r0 + rows)
             if far_outside:
-                x = torch.addcmul(b, d_all[:, :, r0:r1].unsqueeze(-1), rays[:, None, r0:r1])
-                z = x[..., 2]
-                norm = x[..., :2] / z.unsqueeze(-1)
-                del x
-                valid = (norm.abs().amax(-1) <= 1) & (z > DEPTH_EPS)
-                norm.masked_fill_(~valid.unsqueeze(-1), _OUTSIDE)
-                norm = norm.to(feat.dtype)
-                del z
+                norm, valid = _project_to_grid(d_all[:, :, r0:r1], rays[:, r0:r1], b)
+                norm = norm.masked_fill_(~valid.unsqueeze(-1), _OUTSIDE).to(feat.dtype)
             else:
                 pix, front = _project_rays(d_all[:, :, r0:r1], rays[:, r0:r1], b)
                 valid = _inside_source(pix, front, Hs, Ws)
