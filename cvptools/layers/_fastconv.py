@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import math
 import mmap
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -60,22 +61,24 @@ def conv(
     weight: torch.Tensor,
     bias: torch.Tensor | None,
     stride: int = 1,
-    padding: int = 1,
+    padding: int | tuple[int, ...] = 1,
     act: str | None = None,
     slope: float = 0.0,
 ) -> torch.Tensor:
-    """``act(conv(x, weight, bias))`` for 2D or 3D weights (``act``: None, relu, leaky_relu)."""
+    """``act(conv(x, weight, bias))`` for 2D or 3D weights (``act``: None, relu, leaky_relu);
+    ``padding`` one int or one per spatial dimension."""
     global _POINTWISE_BROKEN
     nd = weight.dim() - 2
+    pad = [padding] * nd if isinstance(padding, int) else [int(p) for p in padding]
     if _use_onednn(x):
         a, scalars = _attr(act, slope)
         try:
             return torch.ops.mkldnn._convolution_pointwise(
-                x, weight, bias, [padding] * nd, [stride] * nd, [1] * nd, 1, a, scalars, ""
+                x, weight, bias, pad, [stride] * nd, [1] * nd, 1, a, scalars, ""
             )
         except (RuntimeError, NotImplementedError):
             _POINTWISE_BROKEN = True
-    y = (F.conv2d if nd == 2 else F.conv3d)(x, weight, bias, stride, padding)
+    y = (F.conv2d if nd == 2 else F.conv3d)(x, weight, bias, stride, tuple(pad))
     return _activate(y, act, slope)
 
 
@@ -144,9 +147,15 @@ BANDED_SLAB_BYTES = 8 << 20
 
 
 def single_output_conv3d(
-    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
+    x: torch.Tensor | Sequence[torch.Tensor],
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    pad_rows: bool = True,
 ) -> torch.Tensor:
-    """``conv3d(x, weight, bias, padding=1)[:, 0]`` for a one-output 3x3x3 kernel: ``(B, D, H, W)``.
+    """``conv3d(x, weight, bias, padding=1)[:, 0]`` for a one-output 3x3x3 kernel: ``(B, D, H, W)``
+    (``(B, D, H - 2, W)`` with no padding along the rows ``H`` when ``pad_rows`` is False).
+    ``x`` may be given as a list of row parts (``(B, C, D, h_i, W)``, concatenated along
+    ``H``): they are copied into the slabs below directly.
 
     oneDNN's float32 kernels vectorise over output channels, so one output channel runs at
     12-17 GFLOP/s (the regulariser's last layer: ~0.12 s of a 640x480 forward, ~1.5 s at
@@ -156,36 +165,53 @@ def single_output_conv3d(
     depth tap ``i - o + 1``. That is ``(n_out + 2) / 3`` times the work at the 2D kernels'
     rate. Other dtypes (bf16 runs well as it is) and shapes take :func:`conv`.
     """
-    B, C, D, H, W = x.shape
+    parts = [x] if isinstance(x, torch.Tensor) else list(x)
+    first = parts[0]
+    B, C, D, _, W = first.shape
+    H = sum(p.shape[3] for p in parts)
+    pad = 1 if pad_rows else 0
     if not (
-        x.dtype == torch.float32 and _use_onednn(x) and tuple(weight.shape) == (1, C, 3, 3, 3)
+        first.dtype == torch.float32 and _use_onednn(first)
+        and tuple(weight.shape) == (1, C, 3, 3, 3)
     ):
-        return conv(x, weight, bias)[:, 0]
-    out = torch.empty(B, D, H, W, dtype=x.dtype, device=x.device)
-    x_hwdc = x.permute(0, 3, 4, 2, 1)  # (B, H, W, D, C): one copy per slab below
-    w = weight[0].to(x.dtype)  # (C, 3, 3, 3): channel, depth tap, row, column
+        whole = parts[0] if len(parts) == 1 else torch.cat(parts, 3)
+        return conv(whole, weight, bias, padding=(1, pad, 1))[:, 0]
+    Ho = H - 2 + 2 * pad
+    out = torch.empty(B, D, Ho, W, dtype=first.dtype, device=first.device)
+    # (B, H, W, D, C) views of the parts and their first rows: one copy per slab below.
+    views, starts, pos = [], [], 0
+    for p in parts:
+        views.append(p.permute(0, 3, 4, 2, 1))
+        starts.append(pos)
+        pos += p.shape[3]
+    w = weight[0].to(first.dtype)  # (C, 3, 3, 3): channel, depth tap, row, column
     for d0 in range(0, D, BANDED_DEPTH_CHUNK):
         d1 = min(D, d0 + BANDED_DEPTH_CHUNK)
         s0, s1 = max(0, d0 - 1), min(D, d1 + 1)
         n_out, n_in = d1 - d0, s1 - s0
-        band = torch.zeros(n_out, n_in, C, 3, 3, dtype=x.dtype, device=x.device)
+        band = torch.zeros(n_out, n_in, C, 3, 3, dtype=w.dtype, device=w.device)
         for o in range(n_out):
             for tap in range(3):
                 i = d0 + o - 1 + tap - s0
                 if 0 <= i < n_in:
                     band[o, i] = w[:, tap]
         band = band.view(n_out, n_in * C, 3, 3).contiguous(memory_format=torch.channels_last)
-        b = None if bias is None else bias.to(x.dtype).expand(n_out).contiguous()
-        # Row blocks of ~BANDED_SLAB_BYTES, each with a one-row halo: the slab copies stay
-        # small enough for the heap to recycle them (no page faults, see cvptools.runtime).
-        rows = max(1, BANDED_SLAB_BYTES // (B * W * n_in * C * x.element_size()) - 2)
-        for r0 in range(0, H, rows):
-            r1 = min(H, r0 + rows)
-            h0, h1 = max(0, r0 - 1), min(H, r1 + 1)
-            slab = torch.empty(B, h1 - h0, W, n_in, C, dtype=x.dtype, device=x.device)
-            slab.copy_(x_hwdc[:, h0:h1, :, s0:s1])
-            y = conv(slab.view(B, h1 - h0, W, n_in * C).permute(0, 3, 1, 2), band, b)
-            out[:, d0:d1, r0:r1] = y[:, :, r0 - h0:r1 - h0]
+        b = None if bias is None else bias.to(w.dtype).expand(n_out).contiguous()
+        # Row blocks of ~BANDED_SLAB_BYTES with the rows around them (output row o reads
+        # input rows o - pad .. o + 2 - pad): the slab copies stay small enough for the heap
+        # to recycle them (no page faults, see cvptools.runtime).
+        rows = max(1, BANDED_SLAB_BYTES // (B * W * n_in * C * first.element_size()) - 2)
+        for r0 in range(0, Ho, rows):
+            r1 = min(Ho, r0 + rows)
+            h0, h1 = max(0, r0 - pad), min(H, r1 + 2 - pad)
+            slab = torch.empty(B, h1 - h0, W, n_in, C, dtype=w.dtype, device=w.device)
+            for v, p0 in zip(views, starts):
+                lo, hi = max(h0, p0), min(h1, p0 + v.shape[1])
+                if lo < hi:
+                    slab[:, lo - h0:hi - h0].copy_(v[:, lo - p0:hi - p0, :, s0:s1])
+            y = conv(slab.view(B, h1 - h0, W, n_in * C).permute(0, 3, 1, 2), band, b,
+                     padding=(pad, 1))
+            out[:, d0:d1, r0:r1] = y[:, :, r0 - h0:r1 - h0]  # y's row j is output row h0 + j
             del slab, y
     return out
 

@@ -7,6 +7,7 @@ from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.layers import _fastconv as fc
+from cvptools.layers import _rowstream as rs
 from cvptools.layers._bf16_conv3d import Conv3d, ConvTranspose3d
 
 __all__ = ["ConvBnReLU3d", "CostRegularization3D", "per_sample_batch_stats"]
@@ -113,24 +114,29 @@ class CostRegularization3D(nn.Module):
     Inference (eval mode with autograd off, ``fast_inference`` True) takes a faster path that
     computes the same function up to float rounding: BatchNorm folded into the convs, each
     conv fused with its ReLU (oneDNN on CPU), ``channels_last_3d`` layout, the stride-1
-    transposed conv as a plain conv, and volumes above ``tile_voxels`` voxels processed in
-    spatial tiles with a halo of :attr:`HALO` px (>= the receptive-field radius of 17 px, so
-    the tiles reproduce the untiled logits). Training always runs the plain modules.
+    transposed conv as a plain conv, and volumes above ``chunk_voxels`` voxels streamed
+    through the network in chunks of rows (:mod:`cvptools.layers._rowstream`): each layer
+    keeps the few input rows it still needs and convolves them with the next chunk, so no
+    work is repeated (overlapping tiles would recompute a halo of 18 px, the receptive-field
+    radius rounded up) and every buffer is a chunk, recycled by the heap instead of faulted
+    in. Training always runs the plain modules.
 
     Attributes:
         fast_inference: use the inference path when possible (class default True).
         channels_last: run the inference path in ``channels_last_3d`` layout (True).
-        tile_voxels: most ``M * h * w`` voxels per tile in the inference path (tile window
-            including its halo); ``None`` disables tiling.
+        chunk_voxels: volumes of more than this many ``B * M * H * W`` voxels are streamed in
+            chunks of ``chunk_voxels // (B M W) - 3`` rows (at least 1), so a chunk buffer
+            with its kept rows holds at most ``chunk_voxels`` voxels: the default keeps
+            16-channel float32 buffers below 16 MiB, the mmap threshold of
+            :func:`cvptools.runtime.tune_cpu_allocator`. ``None`` runs whole volumes.
     """
 
-    #: Receptive-field radius of the network in H and W (px at the input resolution).
+    #: Receptive-field radius of the network in H and W (px at the input resolution): an
+    #: output pixel depends on input pixels at most this far away.
     RECEPTIVE_RADIUS = 17
-    #: Halo of inference tiles: the radius rounded up to the stride-2 alignment.
-    HALO = 18
     fast_inference: bool = True
     channels_last: bool = True
-    tile_voxels: int | None = 2**21
+    chunk_voxels: int | None = 2**18 - 2**14
 
     def __init__(self, in_channels: int = 16, base: int = 16) -> None:
         super().__init__()
@@ -295,19 +301,100 @@ class CostRegularization3D(nn.Module):
 
         return cls._wire(block, inputs, p["prob0"])
 
+    @staticmethod
+    def _stream(p: dict, cost: torch.Tensor, rows: int, dtype: torch.dtype,
+                fmt: torch.memory_format) -> torch.Tensor:
+        """The wiring of :meth:`_wire` over chunks of ``rows`` (even) rows of ``cost``:
+        logits ``(B, M, H, W)``.
+
+        The half-resolution layers are streamed (:class:`~cvptools.layers._rowstream.RowConv`:
+        each keeps the rows it still needs). The full-resolution 16-channel layers cost little
+        per voxel against copying their input, so the encoder (conv0, conv0a) instead
+        recomputes a 2-row overlap between chunks (3 rows of conv0, 1 of conv0a), and prob0
+        reads the kept rows and the new ones in place.
+        """
+        def stream(name: str):
+            w, b, stride, transposed = p[name]
+            if transposed:  # stride 2 (stride-1 ones are convs, see _layers)
+                return rs.RowConvTranspose(lambda x: fc.conv_transpose3d(
+                    x, w, b, stride=stride, padding=1, output_padding=stride - 1, act="relu"))
+            return rs.RowConv(
+                lambda x: fc.conv(x, w, b, stride=stride, padding=(1, 0, 1), act="relu"), stride
+            )
+
+        def conv(name: str, x: torch.Tensor) -> torch.Tensor:  # no padding along the rows
+            w, b, stride, _ = p[name]
+            return fc.conv(x, w, b, stride=stride, padding=(1, 0, 1), act="relu")
+
+        half = {name: stream(name) for name in (
+            "conv2", "conv2a", "conv3", "conv4", "conv4a", "conv5", "conv6")}
+        prob0 = rs.RowConv(
+            lambda parts: fc.single_output_conv3d(parts, *p["prob0"], pad_rows=False),
+            joined=False,
+        )
+        skip0, skip2 = rs.RowQueue(), rs.RowQueue()
+        B, C, M, H, W = cost.shape
+        out = torch.empty(B, M, H, W, dtype=dtype, device=cost.device)
+        done = 0
+        for r0 in range(0, H, rows):
+            r1 = min(H, r0 + rows)
+            last = r1 == H
+            # conv0a rows [r0 - 1, r1 + 1), exactly what conv1 reads for half rows
+            # [r0 / 2, r1 / 2); rows outside the volume are zeros (the padding).
+            x = _row_window(cost, r0 - 3, r1 + 3, dtype, fmt)
+            y = _zero_outside(conv("conv0", x), r0 - 2, H)
+            del x
+            c0 = _zero_outside(conv("conv0a", y), r0 - 1, H)
+            del y
+            skip0.put(c0.narrow(-2, 1, r1 - r0))
+            c2 = half["conv2a"].push(half["conv2"].push(conv("conv1", c0), last), last)
+            del c0
+            skip2.put(c2)
+            y = half["conv4a"].push(half["conv4"].push(half["conv3"].push(c2, last), last), last)
+            del c2
+            y = skip2.add_to(half["conv5"].push(y, last))
+            y = skip0.add_to(half["conv6"].push(y, last))
+            z = prob0.push(y, last)
+            del y
+            if z is not None:
+                out[..., done:done + z.shape[-2], :] = z
+                done += z.shape[-2]
+        if done != H or len(skip0) or len(skip2):  # a wiring error, never bad input
+            raise RuntimeError(f"row streaming produced {done} of {H} rows")
+        return out
+
     def _forward_fast(self, cost: torch.Tensor) -> torch.Tensor:
         dtype = fc.autocast_dtype(cost)
         fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
         p = self._folded(dtype, fmt)
         B, _, M, H, W = cost.shape
-        tile = fc.plan_tiles(H, W, M, self.tile_voxels, self.HALO, align=2)
-        if tile is None:
+        budget = self.chunk_voxels
+        if budget is None or B * M * H * W <= budget:
             return self._run_fast(p, [cost.to(dtype).contiguous(memory_format=fmt)]).contiguous()
-        out = torch.empty(B, M, H, W, dtype=dtype, device=cost.device)
-        for y0, y1, ys, ye in fc.windows(H, tile[0], self.HALO, 2):
-            for x0, x1, xs, xe in fc.windows(W, tile[1], self.HALO, 2):
-                window = [cost[..., y0:y1, x0:x1].to(dtype).contiguous(memory_format=fmt)]
-                logits = self._run_fast(p, window)
-                out[..., ys:ye, xs:xe] = logits[..., ys - y0:ye - y0, xs - x0:xe - x0]
-                del logits
-        return out
+        rows = max(2, (budget // (B * M * W) - 6) // 2 * 2)  # even, with the 6-row overlap
+        return self._stream(p, cost, rows, dtype, fmt)
+
+
+def _row_window(
+    cost: torch.Tensor, lo: int, hi: int, dtype: torch.dtype, fmt: torch.memory_format
+) -> torch.Tensor:
+    """Rows ``[lo, hi)`` of ``(B, C, M, H, W)`` as a new ``dtype`` tensor in layout ``fmt``,
+    rows outside ``[0, H)`` zero (one copy)."""
+    H = cost.shape[-2]
+    shape = list(cost.shape)
+    shape[-2] = hi - lo
+    x = torch.empty(shape, dtype=dtype, device=cost.device, memory_format=fmt)
+    a, b = max(lo, 0), min(hi, H)
+    x.narrow(-2, a - lo, b - a).copy_(cost.narrow(-2, a, b - a))
+    return _zero_outside(x, lo, H)
+
+
+def _zero_outside(y: torch.Tensor, start: int, H: int) -> torch.Tensor:
+    """Zero the rows of ``y`` (its row 0 being row ``start``) outside ``[0, H)``, in place."""
+    n = y.shape[-2]
+    top, bottom = min(n, max(0, -start)), min(n, max(0, start + n - H))
+    if top:
+        y.narrow(-2, 0, top).zero_()
+    if bottom:
+        y.narrow(-2, n - bottom, bottom).zero_()
+    return y

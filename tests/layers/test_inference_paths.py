@@ -59,17 +59,62 @@ def test_regularizer_fast_path_is_as_accurate_as_plain():
     assert err_fast < max(2 * err_plain, 1e-6), (err_fast, err_plain)
 
 
-def test_regularizer_tiles_reproduce_the_untiled_volume(monkeypatch):
+@pytest.mark.parametrize("shape", [(1, 4, 2, 6), (1, 4, 6, 10), (2, 6, 22, 14), (1, 8, 74, 20)])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_regularizer_row_streaming_equals_the_plain_network(shape, channels_last):
+    """Streamed in chunks of 2 .. H rows (the last one shorter, or the whole volume in one),
+    the float64 logits equal the plain modules' to rounding: the kept rows, the encoder's
+    recomputed overlap, the zero rows at the volume's ends and the skip queues are exact."""
+    net = _regularizer(1, torch.float64)
+    net.channels_last = channels_last
+    B, M, H, W = shape
+    x = torch.randn(B, 16, M, H, W, dtype=torch.float64)
+    want = _plain(net, x)
+    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+    p = net._folded(torch.float64, fmt)
+    scale = float(want.abs().max())
+    with torch.no_grad():
+        for rows in sorted({2, 4, 6, 8, 16, H}):
+            got = net._stream(p, x, rows, torch.float64, fmt)
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
+
+
+def test_regularizer_streams_volumes_above_chunk_voxels(monkeypatch):
+    """The public switch: ``chunk_voxels`` picks streaming and its rows per chunk (even, with
+    the 6-row overlap), and float32 streaming matches the plain path."""
     net = _regularizer(1)
     x = torch.randn(1, 16, 4, 52, 70)
+    want = _plain(net, x)
+    seen = []
+    inner = CostRegularization3D._stream
+
+    def spy(p, cost, rows, dtype, fmt):
+        seen.append(rows)
+        return inner(p, cost, rows, dtype, fmt)
+
+    monkeypatch.setattr(CostRegularization3D, "_stream", staticmethod(spy))
     with torch.no_grad():
+        net.chunk_voxels = None
         whole = net(x)
-        # 3 x 3 tiles of 20 x 24 px cores (plus 18 px halos), borders and interior.
-        net.tile_voxels = 1
-        monkeypatch.setattr(fc, "plan_tiles", lambda *args, **kw: (20, 24))
-        tiled = net(x)
-    scale = float(whole.abs().max())
-    torch.testing.assert_close(tiled, whole, rtol=0, atol=1e-5 * scale)
+        net.chunk_voxels = 4 * 70 * 17  # 17 rows: 11 after the overlap, rounded down to 10
+        streamed = net(x)
+        net.chunk_voxels = 4 * 70 * 52  # the whole volume fits: no streaming
+        net(x)
+    assert seen == [10]
+    scale = float(want.abs().max())
+    torch.testing.assert_close(whole, want, rtol=0, atol=1e-5 * scale)
+    torch.testing.assert_close(streamed, want, rtol=0, atol=1e-5 * scale)
+
+
+def test_regularizer_streaming_keeps_buffers_below_the_mmap_threshold():
+    """With the default budget a chunk's largest buffer (16 float32 channels at full
+    resolution, the overlap included) stays below tune_cpu_allocator's 16 MiB threshold."""
+    from cvptools.runtime import DEFAULT_MMAP_THRESHOLD
+
+    net = CostRegularization3D()
+    for M, W in [(8, 640), (8, 1600), (8, 320)]:
+        rows = max(2, (net.chunk_voxels // (M * W) - 6) // 2 * 2)
+        assert (rows + 6) * M * W * 16 * 4 < DEFAULT_MMAP_THRESHOLD
 
 
 def test_tile_planner():
@@ -114,7 +159,7 @@ def test_tile_planner_skips_only_repeated_plans(h, w, depth, budget, halo, align
 
 
 @pytest.mark.parametrize("pos", [(24, 24), (25, 23)])
-def test_receptive_field_radius_bounds_the_halo(pos):
+def test_receptive_field_radius_is_tight(pos):
     """Input pixels that influence one output pixel lie within RECEPTIVE_RADIUS of it."""
     net = _regularizer(2, torch.float64)
     net.fast_inference = False
@@ -125,8 +170,6 @@ def test_receptive_field_radius_bounds_the_halo(pos):
     radius = int(max((ys - pos[0]).abs().max(), (xs - pos[1]).abs().max()))
     assert radius <= CostRegularization3D.RECEPTIVE_RADIUS
     assert radius >= CostRegularization3D.RECEPTIVE_RADIUS - 1  # the bound is tight
-    assert CostRegularization3D.HALO >= CostRegularization3D.RECEPTIVE_RADIUS
-    assert CostRegularization3D.HALO % 2 == 0
 
 
 def test_regularizer_bf16_fast_path_close_to_plain_bf16():
@@ -396,13 +439,22 @@ def test_single_output_conv3d_equals_conv3d(depth, with_bias, monkeypatch):
     x = torch.randn(2, 16, depth, 6, 10, generator=g)
     w = torch.randn(1, 16, 3, 3, 3, generator=g)
     b = torch.randn(1, generator=g) if with_bias else None
-    want = torch.nn.functional.conv3d(
-        x.double(), w.double(), None if b is None else b.double(), padding=1
-    )[:, 0]
-    for layout in (torch.channels_last_3d, torch.contiguous_format):
-        got = fc.single_output_conv3d(x.contiguous(memory_format=layout), w, b)
-        assert got.shape == (2, depth, 6, 10) and got.dtype == torch.float32
-        torch.testing.assert_close(got.double(), want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    for pad_rows in (True, False):
+        want = torch.nn.functional.conv3d(
+            x.double(), w.double(), None if b is None else b.double(),
+            padding=(1, int(pad_rows), 1),
+        )[:, 0]
+        tol = 1e-5 * float(want.abs().max())
+        for layout in (torch.channels_last_3d, torch.contiguous_format):
+            xl = x.contiguous(memory_format=layout)
+            got = fc.single_output_conv3d(xl, w, b, pad_rows=pad_rows)
+            assert got.shape == (2, depth, 6 if pad_rows else 4, 10)
+            assert got.dtype == torch.float32
+            torch.testing.assert_close(got.double(), want, rtol=0, atol=tol)
+            # Row parts (as the streamed regulariser gives them) read in place.
+            parts = [xl[..., :1, :], xl[..., 1:4, :], xl[..., 4:, :]]
+            got = fc.single_output_conv3d(parts, w, b, pad_rows=pad_rows)
+            torch.testing.assert_close(got.double(), want, rtol=0, atol=tol)
 
 
 def test_single_output_conv3d_falls_back_for_other_dtypes_and_shapes():
@@ -411,6 +463,9 @@ def test_single_output_conv3d_falls_back_for_other_dtypes_and_shapes():
     w = torch.randn(1, 4, 3, 3, 3, generator=g, dtype=torch.float64)
     want = torch.nn.functional.conv3d(x, w, None, padding=1)[:, 0]
     torch.testing.assert_close(fc.single_output_conv3d(x, w, None), want)
+    unpadded = torch.nn.functional.conv3d(x, w, None, padding=(1, 0, 1))[:, 0]
+    parts = [x[..., :2, :], x[..., 2:, :]]
+    torch.testing.assert_close(fc.single_output_conv3d(parts, w, None, pad_rows=False), unpadded)
     w2 = torch.randn(2, 4, 3, 3, 3, generator=g)  # two outputs: not this function's shape
     want2 = torch.nn.functional.conv3d(x.float(), w2, None, padding=1)[:, 0]
     torch.testing.assert_close(fc.single_output_conv3d(x.float(), w2, None), want2)

@@ -44,11 +44,11 @@ def test_tiled_inference_matches_untiled(monkeypatch):
     net, s = _net_and_sample()
     with torch.no_grad():
         whole = net(*_args(s))
-        # Feature tiles of <= 150 px windows, regulariser tiles of 8 x 12 px cores.
+        # Feature tiles of <= 150 px windows, the regulariser streamed in 2-row chunks.
         net.feature_net.tile_pixels = 150
-        net.regularizer.tile_voxels = 1
+        net.regularizer.chunk_voxels = 1
         monkeypatch.setattr(fc, "plan_tiles", lambda h, w, d, budget, halo, align=1: (
-            (8, 12) if align == 2 else (max(1, 150 // w), w)
+            max(1, 150 // w), w
         ))
         tiled = net(*_args(s))
     _compare(tiled, whole)
