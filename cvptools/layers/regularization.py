@@ -114,7 +114,7 @@ class CostRegularization3D(nn.Module):
     Inference (eval mode with autograd off, ``fast_inference`` True) takes a faster path that
     computes the same function up to float rounding: BatchNorm folded into the convs, each
     conv fused with its ReLU (oneDNN on CPU), ``channels_last_3d`` layout, the stride-1
-    transposed conv as a plain conv, and volumes above ``chunk_voxels`` voxels streamed
+    transposed conv as a plain conv, and volumes above ``chunk_bytes`` streamed
     through the network in chunks of rows (:mod:`cvptools.layers._rowstream`): each layer
     keeps the few input rows it still needs and convolves them with the next chunk, so no
     work is repeated (overlapping tiles would recompute a halo of 18 px, the receptive-field
@@ -124,10 +124,10 @@ class CostRegularization3D(nn.Module):
     Attributes:
         fast_inference: use the inference path when possible (class default True).
         channels_last: run the inference path in ``channels_last_3d`` layout (True).
-        chunk_voxels: volumes of more than this many ``B * M * H * W`` voxels are streamed in
-            chunks of ``chunk_voxels // (B M W) - 3`` rows (at least 1), so a chunk buffer
-            with its kept rows holds at most ``chunk_voxels`` voxels: the default keeps
-            16-channel float32 buffers below 16 MiB, the mmap threshold of
+        chunk_bytes: most bytes of a full-resolution buffer in the inference path (a chunk
+            of rows with its 6-row overlap, at the widest full-resolution channel count and
+            the compute dtype). Larger volumes are streamed in chunks of (even) rows; the
+            default, 15 MiB, keeps every buffer below 16 MiB, the mmap threshold of
             :func:`cvptools.runtime.tune_cpu_allocator`. ``None`` runs whole volumes.
     """
 
@@ -136,7 +136,7 @@ class CostRegularization3D(nn.Module):
     RECEPTIVE_RADIUS = 17
     fast_inference: bool = True
     channels_last: bool = True
-    chunk_voxels: int | None = 2**18 - 2**14
+    chunk_bytes: int | None = 15 << 20
 
     def __init__(self, in_channels: int = 16, base: int = 16) -> None:
         super().__init__()
@@ -367,12 +367,24 @@ class CostRegularization3D(nn.Module):
         dtype = fc.autocast_dtype(cost)
         fmt = torch.channels_last_3d if self.channels_last else torch.contiguous_format
         p = self._folded(dtype, fmt)
-        B, _, M, H, W = cost.shape
-        budget = self.chunk_voxels
-        if budget is None or B * M * H * W <= budget:
+        budget = self.chunk_bytes
+        rows = None if budget is None else self._stream_rows(cost.shape, p, dtype, budget)
+        if rows is None:
             return self._run_fast(p, [cost.to(dtype).contiguous(memory_format=fmt)]).contiguous()
-        rows = max(2, (budget // (B * M * W) - 6) // 2 * 2)  # even, with the 6-row overlap
         return self._stream(p, cost, rows, dtype, fmt)
+
+    @staticmethod
+    def _stream_rows(
+        shape: torch.Size, p: dict, dtype: torch.dtype, budget: int
+    ) -> int | None:
+        """Rows per streamed chunk (even, >= 2) so a full-resolution chunk buffer with its
+        6-row overlap holds <= ``budget`` bytes; None when the whole volume fits."""
+        B, C, M, H, W = shape
+        channels = max(C, p["conv0"][0].shape[0])
+        row_bytes = B * M * W * channels * torch.empty(0, dtype=dtype).element_size()
+        if H * row_bytes <= budget:
+            return None
+        return max(2, (budget // row_bytes - 6) // 2 * 2)
 
 
 def _row_window(

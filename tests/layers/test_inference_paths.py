@@ -79,8 +79,8 @@ def test_regularizer_row_streaming_equals_the_plain_network(shape, channels_last
             torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
 
 
-def test_regularizer_streams_volumes_above_chunk_voxels(monkeypatch):
-    """The public switch: ``chunk_voxels`` picks streaming and its rows per chunk (even, with
+def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
+    """The public switch: ``chunk_bytes`` picks streaming and its rows per chunk (even, with
     the 6-row overlap), and float32 streaming matches the plain path."""
     net = _regularizer(1)
     x = torch.randn(1, 16, 4, 52, 70)
@@ -94,13 +94,17 @@ def test_regularizer_streams_volumes_above_chunk_voxels(monkeypatch):
 
     monkeypatch.setattr(CostRegularization3D, "_stream", staticmethod(spy))
     with torch.no_grad():
-        net.chunk_voxels = None
+        row = 4 * 70 * 16 * 4  # bytes of one row: M W, 16 float32 channels
+        net.chunk_bytes = None
         whole = net(x)
-        net.chunk_voxels = 4 * 70 * 17  # 17 rows: 11 after the overlap, rounded down to 10
+        net.chunk_bytes = 17 * row  # 17 rows: 11 after the overlap, rounded down to 10
         streamed = net(x)
-        net.chunk_voxels = 4 * 70 * 52  # the whole volume fits: no streaming
+        net.chunk_bytes = 52 * row  # the whole volume fits: no streaming
         net(x)
-    assert seen == [10]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            net.chunk_bytes = 17 * row  # bf16: half the bytes a row, 22 rows after the overlap
+            net(x)
+    assert seen == [10, 28]
     scale = float(want.abs().max())
     torch.testing.assert_close(whole, want, rtol=0, atol=1e-5 * scale)
     torch.testing.assert_close(streamed, want, rtol=0, atol=1e-5 * scale)
@@ -112,9 +116,12 @@ def test_regularizer_streaming_keeps_buffers_below_the_mmap_threshold():
     from cvptools.runtime import DEFAULT_MMAP_THRESHOLD
 
     net = CostRegularization3D()
-    for M, W in [(8, 640), (8, 1600), (8, 320)]:
-        rows = max(2, (net.chunk_voxels // (M * W) - 6) // 2 * 2)
+    p = net._folded(torch.float32, torch.channels_last_3d)
+    for M, H, W in [(8, 480, 640), (8, 1184, 1600), (8, 240, 320), (48, 148, 200)]:
+        rows = net._stream_rows((1, 16, M, H, W), p, torch.float32, net.chunk_bytes)
+        assert rows is not None and rows >= 2
         assert (rows + 6) * M * W * 16 * 4 < DEFAULT_MMAP_THRESHOLD
+    assert net._stream_rows((1, 16, 48, 60, 80), p, torch.float32, net.chunk_bytes) is None
 
 
 def test_tile_planner():

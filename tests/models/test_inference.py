@@ -46,7 +46,7 @@ def test_tiled_inference_matches_untiled(monkeypatch):
         whole = net(*_args(s))
         # Feature tiles of <= 150 px windows, the regulariser streamed in 2-row chunks.
         net.feature_net.tile_pixels = 150
-        net.regularizer.chunk_voxels = 1
+        net.regularizer.chunk_bytes = 1
         monkeypatch.setattr(fc, "plan_tiles", lambda h, w, d, budget, halo, align=1: (
             max(1, 150 // w), w
         ))
