@@ -12,7 +12,8 @@ A forward pass allocates and frees gigabytes of tensors (every conv output, ever
   also gives back, and faults in again, the smaller blocks between tiles.
 
 :func:`tune_cpu_allocator` by default fixes the mmap threshold at 16 MiB (the feature tiles'
-~15 MiB activations are recycled from the heap; volume-sized buffers are mapped and unmapped)
+~15 MiB activations and the regulariser's row chunks are recycled from the heap; volume-sized
+buffers are mapped and unmapped)
 and lets the heap keep up to 1 GiB of free memory at its top. Measured at 640x480 / 5 views,
 fp32, 2 cores: 0.29 M page faults and ~0.6 s system time per forward, peak RSS 0.80-0.84 GiB.
 

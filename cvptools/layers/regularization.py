@@ -292,14 +292,7 @@ class CostRegularization3D(nn.Module):
 
     @classmethod
     def _run_fast(cls, p: dict, inputs: list[torch.Tensor]) -> torch.Tensor:
-        def block(name: str, y: torch.Tensor) -> torch.Tensor:
-            w, b, stride, transposed = p[name]
-            if transposed:
-                return fc.conv_transpose3d(y, w, b, stride=stride, padding=1,
-                                           output_padding=stride - 1, act="relu")
-            return fc.conv(y, w, b, stride=stride, act="relu")
-
-        return cls._wire(block, inputs, p["prob0"])
+        return cls._wire(lambda name, y: _folded_block(p[name], y), inputs, p["prob0"])
 
     @staticmethod
     def _stream(p: dict, cost: torch.Tensor, rows: int, dtype: torch.dtype,
@@ -314,17 +307,13 @@ class CostRegularization3D(nn.Module):
         reads the kept rows and the new ones in place.
         """
         def stream(name: str):
-            w, b, stride, transposed = p[name]
+            _, _, stride, transposed = p[name]
             if transposed:  # stride 2 (stride-1 ones are convs, see _layers)
-                return rs.RowConvTranspose(lambda x: fc.conv_transpose3d(
-                    x, w, b, stride=stride, padding=1, output_padding=stride - 1, act="relu"))
-            return rs.RowConv(
-                lambda x: fc.conv(x, w, b, stride=stride, padding=(1, 0, 1), act="relu"), stride
-            )
+                return rs.RowConvTranspose(lambda x: _folded_block(p[name], x))
+            return rs.RowConv(lambda x: _folded_block(p[name], x, row_padding=0), stride)
 
         def conv(name: str, x: torch.Tensor) -> torch.Tensor:  # no padding along the rows
-            w, b, stride, _ = p[name]
-            return fc.conv(x, w, b, stride=stride, padding=(1, 0, 1), act="relu")
+            return _folded_block(p[name], x, row_padding=0)
 
         half = {name: stream(name) for name in (
             "conv2", "conv2a", "conv3", "conv4", "conv4a", "conv5", "conv6")}
@@ -385,6 +374,18 @@ class CostRegularization3D(nn.Module):
         if H * row_bytes <= budget:
             return None
         return max(2, (budget // row_bytes - 6) // 2 * 2)
+
+
+def _folded_block(entry: tuple, x: torch.Tensor, row_padding: int = 1) -> torch.Tensor:
+    """One folded block of :meth:`CostRegularization3D._folded` (``(weight, bias, stride,
+    transposed)``) with its ReLU; ``row_padding`` 0 leaves the rows (dim -2) of a conv
+    unpadded, for the streamed path (transposed convs always pad 1, output padding
+    ``stride - 1``)."""
+    w, b, stride, transposed = entry
+    if transposed:
+        return fc.conv_transpose3d(x, w, b, stride=stride, padding=1,
+                                   output_padding=stride - 1, act="relu")
+    return fc.conv(x, w, b, stride=stride, padding=(1, row_padding, 1), act="relu")
 
 
 def _row_window(
