@@ -4,14 +4,19 @@ Every case runs in a fresh subprocess (so its peak RSS is its own), with random 
 mode under ``torch.inference_mode``, coarse M = 48 and 8 residual hypotheses. In the same
 process a bare Conv2d/Conv3d stack of known FLOPs is timed right after the network, and the
 network's achieved GFLOP/s is reported as a fraction of the stack's. Timings on a shared
-machine are noisy: compare ratios measured in one run (``--compare-to`` times another source
-tree, e.g. ``git archive HEAD``, case by case in the same run).
+machine are noisy (DESIGN.md sec. 7: about +-30%): compare ratios measured in one run.
+``--compare-to`` times another source tree (e.g. ``git archive HEAD``) case by case in the same
+run; ``--against-released`` times a stand-in for the released implementation (this package's
+legacy mode, which computes the released numerics, run through the plain ``nn.Module`` paths
+the released code uses) alternated with this code, so the released reference times of DESIGN.md
+sec. 7 can be compared as a ratio measured in one run.
 
 Usage (from the repository root)::
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/forward.py
     .venv/bin/python benchmarks/forward.py --cases 640x480/5 --precision both --repeats 3
     .venv/bin/python benchmarks/forward.py --cases 640x480/5 --compare-to /tmp/cvptools-head
+    .venv/bin/python benchmarks/forward.py --cases 640x480/5 --against-released --rounds 3
 
 This is not a test; it prints a table and the targets it meets (see benchmarks/README.md).
 """
@@ -224,6 +229,20 @@ def accuracy_worker(spec: dict) -> dict:
             "spacing_median": float(spacing.median())}
 
 
+def released_equivalent(cfg_cls, net_cls, levels: int):
+    """The stand-in for the released implementation: ``legacy=True`` (the released numerics,
+    DESIGN.md sec. 4) with the feature net and regulariser on their plain ``nn.Module`` paths
+    (``fast_inference`` off: ``nn.Conv2d``, ``nn.Conv3d`` + ``BatchNorm3d`` + ReLU as
+    released), fp32, in eval mode. Its peak RSS and time match DESIGN.md sec. 7 (checked in
+    session 8: 160x128/3 0.67 GiB, 1.2-1.5 s; 640x480/5 1.62 GiB, 11.4-12.9 s; 1600x1184/5
+    7.50 GiB, 92 s; released: 0.70, 1.65; 1.74, 12.5; 7.4, 95)."""
+    net = net_cls(cfg_cls(levels=levels, coarse_planes=COARSE_PLANES,
+                          residual_hypotheses=RESIDUAL, legacy=True)).eval()
+    net.feature_net.fast_inference = False
+    net.regularizer.fast_inference = False
+    return net
+
+
 def worker(spec: dict) -> dict:
     import torch
 
@@ -232,6 +251,9 @@ def worker(spec: dict) -> dict:
 
     if spec.get("mode") == "accuracy":
         return accuracy_worker(spec)
+    released = spec.get("mode") == "released"
+    if released:  # the released code tunes nothing
+        spec = {**spec, "allocator": "default", "precision": "fp32", "channels_last": None}
     torch.set_num_threads(spec["threads"])
     if spec.get("allocator", "tuned") == "tuned":
         try:  # as the cvptools command line does (absent from older trees: then default)
@@ -246,10 +268,13 @@ def worker(spec: dict) -> dict:
         tune_cpu_allocator(mmap_threshold=None)
     width, height, views, levels = CASES[spec["case"]]
     torch.manual_seed(0)
-    cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL,
-                    precision=spec["precision"])
-    net = CVPMVSNet(cfg).eval()
-    _apply_channels_last(net, spec["channels_last"])
+    if released:
+        net = released_equivalent(CVPConfig, CVPMVSNet, levels)
+    else:
+        cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES,
+                        residual_hypotheses=RESIDUAL, precision=spec["precision"])
+        net = CVPMVSNet(cfg).eval()
+        _apply_channels_last(net, spec["channels_last"])
     inputs = scene(width, height, views)
     times, cpu = [], []
     with torch.inference_mode():
@@ -264,7 +289,7 @@ def worker(spec: dict) -> dict:
     rss = _peak_rss_gib()
     res = {
         "case": spec["case"],
-        "precision": spec["precision"],
+        "precision": "released-equivalent" if released else spec["precision"],
         "median_s": statistics.median(times),
         "times": times,
         "cpu_s": statistics.median(cpu),
@@ -362,8 +387,39 @@ def _fmt_row(r, base=None) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def targets(results: list[dict]) -> list[tuple[str, str, bool | None]]:
-    """(target, measured, met) for the targets the run has data for."""
+#: (case, precision) -> its time target (s), as in the issue.
+TIME_TARGETS = {("640x480/5", "fp32"): 5.5, ("1600x1184/5", "fp32"): 40.0,
+                ("640x480/5", "bf16"): 3.0}
+
+
+def against_released(ours: list[dict], equivalent: list[dict]) -> dict | None:
+    """This code against the released-equivalent of the same rounds (alternated workers).
+
+    Returns the median over rounds of the per-round time ratio (equivalent / ours: each round
+    runs both in one phase of the host), the pooled times and the peak-RSS ratio, and the time
+    at the released reference speed: ``RELEASED time / ratio``, i.e. what this code takes when
+    the host runs the released code in DESIGN.md sec. 7's time. None when a run failed or the
+    case has no reference.
+    """
+    case = ours[0]["case"] if ours else None
+    if (case not in RELEASED or not equivalent or len(ours) != len(equivalent)
+            or any("error" in r for r in ours + equivalent)):
+        return None
+    ratios = [e["median_s"] / o["median_s"] for o, e in zip(ours, equivalent)]
+    ratio = statistics.median(ratios)
+    return {
+        "case": case, "precision": ours[0]["precision"], "ratio": ratio, "round_ratios": ratios,
+        "ours_s": statistics.median(t for r in ours for t in r["times"]),
+        "equivalent_s": statistics.median(t for r in equivalent for t in r["times"]),
+        "rss_ratio": (max(e["peak_rss_gib"] for e in equivalent)
+                      / max(o["peak_rss_gib"] for o in ours)),
+        "at_released_speed_s": RELEASED[case][0] / ratio,
+    }
+
+
+def targets(results: list[dict], released: list[dict] = ()) -> list[tuple[str, str, bool | None]]:
+    """(target, measured, met) for the targets the run has data for; ``released`` holds
+    :func:`against_released` results (the time targets at the released reference speed)."""
     get = {(r["case"], r["precision"]): r for r in results if "error" not in r}
     out = []
 
@@ -398,6 +454,14 @@ def targets(results: list[dict]) -> list[tuple[str, str, bool | None]]:
     for (case, prec), r in sorted(get.items()):
         out.append((f"{prec} {case}: >= 75% of the bare conv stack",
                     f"{100 * r['fraction_of_stack']:.0f}%", r["fraction_of_stack"] >= 0.75))
+    for a in released:
+        limit = TIME_TARGETS.get((a["case"], a["precision"]))
+        if limit is not None:
+            ref = RELEASED[a["case"]][0]
+            out.append((f"{a['precision']} {a['case']}: <= {limit:g} s at the released "
+                        f"reference speed ({ref:g} s / same-run ratio)",
+                        f"{a['at_released_speed_s']:.2f} s ({a['ratio']:.2f}x)",
+                        a["at_released_speed_s"] <= limit))
     return out
 
 
@@ -420,11 +484,16 @@ def main(argv=None) -> int:
     p.add_argument("--compare-to", metavar="DIR", default=None,
                    help="another source tree holding cvptools/ (e.g. an export of git HEAD): "
                         "each case also runs with it, and speed / memory ratios are printed")
+    p.add_argument("--against-released", action="store_true",
+                   help="also time the released-equivalent (legacy numerics on the plain "
+                        "nn.Module paths, fp32, glibc's allocator) of each case that DESIGN.md "
+                        "sec. 7 measured, alternated with this code, and report the time "
+                        "targets at the released reference speed")
     p.add_argument("--rounds", type=int, default=1,
-                   help="with --compare-to: alternate the two trees this many times per case "
-                        "(a fresh worker of --repeats forwards each); times are pooled. The "
-                        "host's speed drifts over minutes, so alternating is what makes the "
-                        "ratio fair")
+                   help="with --compare-to / --against-released: alternate the runs this "
+                        "many times per case (a fresh worker of --repeats forwards each); "
+                        "times are pooled. The host's speed drifts over minutes, so "
+                        "alternating is what makes the ratio fair")
     p.add_argument("--no-accuracy", action="store_true",
                    help="skip the bf16-vs-fp32 depth comparison (a separate process with "
                         "calibrated random weights: one fp32 and one bf16 forward)")
@@ -457,30 +526,54 @@ def main(argv=None) -> int:
           f"repeats {args.repeats}, channels-last {args.channels_last}, allocator {args.allocator}")
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
-    results, bases = [], []
+    results, bases, equivalents, released = [], [], [], []
     for case in cases:
+        runs = {prec: ([], []) for prec in precisions}  # (baseline runs, our runs)
+        equiv: list[dict] = []
+        for _ in range(args.rounds):  # alternated, so each round sees one phase of the host
+            if args.against_released and case in RELEASED:
+                equiv.append(run_case(case, "fp32", args, mode="released"))
+            for prec in precisions:
+                if args.compare_to:
+                    runs[prec][0].append(run_case(case, prec, args, args.compare_to))
+                runs[prec][1].append(run_case(case, prec, args))
+        if equiv:
+            equivalents.append(_pool(equiv))
+            print(_fmt_row(equivalents[-1]), flush=True)
         for prec in precisions:
-            if args.compare_to:
-                pairs = [(run_case(case, prec, args, args.compare_to), run_case(case, prec, args))
-                         for _ in range(max(1, args.rounds))]
-                base, r = _pool([b for b, _ in pairs]), _pool([o for _, o in pairs])
-            else:
-                base, r = None, run_case(case, prec, args)
+            base = _pool(runs[prec][0]) if args.compare_to else None
+            r = _pool(runs[prec][1])
+            if equiv:
+                a = against_released(runs[prec][1], equiv)
+                if a is not None:
+                    released.append(a)
             if prec == "bf16" and not args.no_accuracy and "error" not in r:
                 acc = run_case(case, prec, args, mode="accuracy")
                 r.update({k: v for k, v in acc.items() if k.startswith(("bf16", "spacing"))})
             results.append(r)
             bases.append(base)
             print(_fmt_row(r, base), flush=True)
+    if released:
+        print()
+        print("| case | precision | this code s | released-equivalent s | ratio per round "
+              "| ratio (median) | RSS ratio | at released speed s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for a in released:
+            rounds = ", ".join(f"{x:.2f}" for x in a["round_ratios"])
+            print(f"| {a['case']} | {a['precision']} | {a['ours_s']:.2f} | "
+                  f"{a['equivalent_s']:.2f} | {rounds} | {a['ratio']:.2f}x | "
+                  f"{a['rss_ratio']:.2f}x | {a['at_released_speed_s']:.2f} |")
     print()
     print("| target | measured | met |")
     print("|---|---|---|")
-    for name, measured, met in targets(results):
+    for name, measured, met in targets(results, released):
         print(f"| {name} | {measured} | {'-' if met is None else ('yes' if met else 'no')} |")
     if args.json:
         from cvptools._atomic import atomic_write_text
 
-        atomic_write_text(args.json, json.dumps({"results": results, "baseline": bases}, indent=1))
+        atomic_write_text(args.json, json.dumps(
+            {"results": results, "baseline": bases, "released_equivalent": equivalents,
+             "against_released": released}, indent=1))
     return 0
 
 

@@ -31,3 +31,55 @@ def test_ab_forward_imports_a_baseline_tree_under_its_own_name(tmp_path):
     inputs = ab_forward.scene(32, 24, 2)
     with torch.inference_mode():
         torch.testing.assert_close(old(*inputs).depth, new(*inputs).depth, rtol=0, atol=0)
+
+
+def _forward_module():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import forward
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return forward
+
+
+def test_released_equivalent_runs_the_plain_modules_on_the_released_numerics():
+    """The stand-in for the released code computes what legacy mode computes (checked against
+    the released outputs in tests/models), through the plain nn.Module paths."""
+    forward = _forward_module()
+    from cvptools.models import CVPConfig, CVPMVSNet
+
+    torch.manual_seed(0)
+    equivalent = forward.released_equivalent(CVPConfig, CVPMVSNet, levels=2)
+    assert equivalent.config.legacy is not None and not equivalent.training
+    assert equivalent.config.coarse_planes == forward.COARSE_PLANES
+    assert equivalent.config.residual_hypotheses == forward.RESIDUAL
+    fast = CVPMVSNet(equivalent.config).eval()  # the same numerics on the inference paths
+    fast.load_state_dict(equivalent.state_dict())
+    inputs = forward.scene(64, 48, 3)
+    with torch.inference_mode():
+        assert not equivalent.feature_net._can_run_fast()
+        assert not equivalent.regularizer._can_run_fast()
+        assert fast.feature_net._can_run_fast() and fast.regularizer._can_run_fast()
+        plain, quick = equivalent(*inputs), fast(*inputs)
+    torch.testing.assert_close(plain.depth, quick.depth, rtol=1e-4, atol=1e-3)
+
+
+def test_against_released_takes_the_median_of_same_round_ratios():
+    forward = _forward_module()
+    case = "640x480/5"
+
+    def run(times, rss=1.0):
+        return {"case": case, "precision": "fp32", "median_s": sorted(times)[len(times) // 2],
+                "times": times, "peak_rss_gib": rss}
+
+    ours = [run([5.0, 5.0, 5.0]), run([8.0, 8.0, 8.0]), run([6.0, 6.0, 6.0], 0.8)]
+    equiv = [run([12.0, 12.0, 12.0], 1.6), run([16.0, 16.0, 16.0]), run([15.0, 15.0, 15.0])]
+    a = forward.against_released(ours, equiv)
+    assert a["round_ratios"] == [2.4, 2.0, 2.5]
+    assert a["ratio"] == 2.4  # not the ratio of pooled medians (15 / 6 = 2.5)
+    assert abs(a["at_released_speed_s"] - 12.5 / 2.4) < 1e-12
+    assert a["rss_ratio"] == 1.6 / 1.0
+    ((name, measured, met),) = [t for t in forward.targets([], [a]) if "released" in t[0]]
+    assert name.startswith("fp32 640x480/5: <= 5.5 s") and met and measured.startswith("5.21 s")
+    assert forward.against_released(ours, equiv[:2]) is None  # rounds must pair up
+    assert forward.against_released([{**ours[0], "case": "640x480/3"}], equiv[:1]) is None
