@@ -14,9 +14,13 @@ Usage (from the repository root)::
     git archive HEAD cvptools | tar -x -C /tmp/base      # a baseline tree
     .venv/bin/python benchmarks/ab_forward.py /tmp/base --case 640x480/5 --pairs 8
     .venv/bin/python benchmarks/ab_forward.py /tmp/base --case 640x480/5 --precision bf16
+    .venv/bin/python benchmarks/ab_forward.py --against-released --case 640x480/5 --pairs 8
 
 Prints each forward's time and page faults, the medians, and the median pairwise ratio
-(baseline time / this tree's time: above 1 means this tree is faster). Not a test.
+(baseline time / this tree's time: above 1 means this tree is faster). With
+``--against-released`` the baseline is ``forward.released_equivalent`` (the released numerics
+on the plain ``nn.Module`` paths, fp32) instead of another tree, and the time at the released
+reference speed (DESIGN.md sec. 7 time / that ratio) is printed too. Not a test.
 """
 
 from __future__ import annotations
@@ -35,7 +39,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from forward import CASES, COARSE_PLANES, RESIDUAL, scene  # noqa: E402
+from forward import (  # noqa: E402
+    CASES,
+    COARSE_PLANES,
+    RELEASED,
+    RESIDUAL,
+    released_equivalent,
+    scene,
+)
 
 ALIAS = "cvpbase"
 
@@ -58,7 +69,10 @@ def import_baseline(tree: Path, into: Path):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("baseline", type=Path, help="a source tree holding cvptools/")
+    p.add_argument("baseline", type=Path, nargs="?", default=None,
+                   help="a source tree holding cvptools/")
+    p.add_argument("--against-released", action="store_true",
+                   help="the baseline is the released-equivalent of this tree (no tree given)")
     p.add_argument("--case", default="640x480/5", choices=list(CASES))
     p.add_argument("--pairs", type=int, default=8, help="alternated pairs of forwards (>= 1)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
@@ -66,6 +80,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.pairs < 1:
         p.error("--pairs must be >= 1")
+    if (args.baseline is None) == (not args.against_released):
+        p.error("give a baseline tree or --against-released (one of the two)")
+    if args.against_released and args.case not in RELEASED:
+        p.error(f"--against-released needs a case with a released time: {list(RELEASED)}")
 
     import torch
 
@@ -75,19 +93,23 @@ def main(argv=None) -> int:
     tune_cpu_allocator()  # as the cvptools command line does (both trees share the process)
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        base = import_baseline(args.baseline, Path(tmp))
         width, height, views, levels = CASES[args.case]
         kw = dict(levels=levels, coarse_planes=COARSE_PLANES, residual_hypotheses=RESIDUAL,
                   precision=args.precision)
         torch.manual_seed(0)
         new = CVPMVSNet(CVPConfig(**kw)).eval()
-        old = base.CVPMVSNet(base.CVPConfig(**kw)).eval()
+        if args.against_released:  # other numerics: the depths differ by design
+            old = released_equivalent(CVPConfig, CVPMVSNet, levels)
+        else:
+            base = import_baseline(args.baseline, Path(tmp))
+            old = base.CVPMVSNet(base.CVPConfig(**kw)).eval()
         old.load_state_dict(new.state_dict())
         inputs = scene(width, height, views)
         times: dict[str, list[float]] = {"baseline": [], "this": []}
         with torch.inference_mode():
             diff = float((old(*inputs).depth - new(*inputs).depth).abs().max())  # warm-up
-            print(f"# {args.case} {args.precision}, {args.threads} threads; "
+            what = "released-equivalent" if args.against_released else str(args.baseline)
+            print(f"# {args.case} {args.precision} against {what}, {args.threads} threads; "
                   f"max |depth difference| {diff:.3g}")
             for i in range(args.pairs):
                 order = [("baseline", old), ("this", new)]
@@ -103,8 +125,12 @@ def main(argv=None) -> int:
     ratios = [b / t for b, t in zip(times["baseline"], times["this"])]
     for name, ts in times.items():
         print(f"{name:8s} median {statistics.median(ts):.3f} s, min {min(ts):.3f} s")
-    print(f"baseline / this, median of {len(ratios)} pairs: {statistics.median(ratios):.3f}x "
+    ratio = statistics.median(ratios)
+    print(f"baseline / this, median of {len(ratios)} pairs: {ratio:.3f}x "
           f"(pairs range {min(ratios):.2f}-{max(ratios):.2f})")
+    if args.against_released:
+        ref = RELEASED[args.case][0]
+        print(f"at the released reference speed ({ref:g} s / ratio): {ref / ratio:.2f} s")
     return 0
 
 
