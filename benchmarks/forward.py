@@ -427,16 +427,18 @@ def targets(results: list[dict], released: list[dict] = ()) -> list[tuple[str, s
         r = get.get(key)
         out.append((name, text(r) if r else "not run", fn(r) if r else None))
 
-    add("fp32 640x480/5: <= 5.5 s", ("640x480/5", "fp32"), lambda r: r["median_s"] <= 5.5,
-        lambda r: f"{r['median_s']:.2f} s")
+    def time_target(case, prec, digits):
+        limit = TIME_TARGETS[(case, prec)]
+        add(f"{prec} {case}: <= {limit:g} s", (case, prec), lambda r: r["median_s"] <= limit,
+            lambda r: f"{r['median_s']:.{digits}f} s")
+
+    time_target("640x480/5", "fp32", 2)
     add("fp32 640x480/5: peak RSS <= 0.9 GiB", ("640x480/5", "fp32"),
         lambda r: r["peak_rss_gib"] <= 0.9, lambda r: f"{r['peak_rss_gib']:.2f} GiB")
-    add("fp32 1600x1184/5: <= 40 s", ("1600x1184/5", "fp32"), lambda r: r["median_s"] <= 40,
-        lambda r: f"{r['median_s']:.1f} s")
+    time_target("1600x1184/5", "fp32", 1)
     add("fp32 1600x1184/5: peak RSS <= 3.5 GiB", ("1600x1184/5", "fp32"),
         lambda r: r["peak_rss_gib"] <= 3.5, lambda r: f"{r['peak_rss_gib']:.2f} GiB")
-    add("bf16 640x480/5: <= 3 s", ("640x480/5", "bf16"), lambda r: r["median_s"] <= 3.0,
-        lambda r: f"{r['median_s']:.2f} s")
+    time_target("640x480/5", "bf16", 2)
     acc = get.get(("640x480/5", "bf16"))
     if acc is not None and "bf16_vs_fp32_median" in acc:
         m = acc["bf16_vs_fp32_median"]
