@@ -233,9 +233,9 @@ def released_equivalent(cfg_cls, net_cls, levels: int):
     """The stand-in for the released implementation: ``legacy=True`` (the released numerics,
     DESIGN.md sec. 4) with the feature net and regulariser on their plain ``nn.Module`` paths
     (``fast_inference`` off: ``nn.Conv2d``, ``nn.Conv3d`` + ``BatchNorm3d`` + ReLU as
-    released), fp32, in eval mode. Its peak RSS and time match DESIGN.md sec. 7 (checked in
-    session 8: 160x128/3 0.67 GiB, 1.2-1.5 s; 640x480/5 1.62 GiB, 11.4-12.9 s; 1600x1184/5
-    7.50 GiB, 92 s; released: 0.70, 1.65; 1.74, 12.5; 7.4, 95)."""
+    released), fp32, in eval mode. Its peak RSS and time match DESIGN.md sec. 7 (session 8:
+    160x128/3 0.66-0.69 GiB, 1.2-1.5 s; 640x480/5 1.59-1.70 GiB, 9.5-13.1 s; 1600x1184/5
+    7.50-7.59 GiB, 83.5-92 s; released: 0.70 GiB, 1.65 s; 1.74, 12.5; 7.4, 95)."""
     net = net_cls(cfg_cls(levels=levels, coarse_planes=COARSE_PLANES,
                           residual_hypotheses=RESIDUAL, legacy=True)).eval()
     net.feature_net.fast_inference = False
