@@ -15,7 +15,9 @@ A forward pass allocates and frees gigabytes of tensors (every conv output, ever
 ~15 MiB activations and the regulariser's row chunks are recycled from the heap; volume-sized
 buffers are mapped and unmapped)
 and lets the heap keep up to 1 GiB of free memory at its top. Measured at 640x480 / 5 views,
-fp32, 2 cores: 0.29 M page faults and ~0.6 s system time per forward, peak RSS 0.80-0.84 GiB.
+fp32, 2 cores: 0.29 M page faults and ~0.6 s system time per forward, peak RSS 0.80-0.84 GiB
+with tiled regularisation (session 6); 0.13-0.14 M faults, ~0.48 s system time and
+0.79-0.82 GiB since the regulariser streams rows (sessions 7-8).
 
 ``mmap_threshold=None`` maps nothing: every buffer is recycled from the heap and a forward
 takes no page faults once the heap has grown (1600x1184: 34.2 s against 41.9 s for the 8 MiB

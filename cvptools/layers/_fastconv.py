@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cvptools.layers import _rowstream as rs
 from cvptools.runtime import _trim_heap
 
 __all__: list[str] = []
@@ -168,22 +169,16 @@ def single_output_conv3d(
     parts = [x] if isinstance(x, torch.Tensor) else list(x)
     first = parts[0]
     B, C, D, _, W = first.shape
-    H = sum(p.shape[3] for p in parts)
+    H = rs.rows_of(parts)
     pad = 1 if pad_rows else 0
     if not (
         first.dtype == torch.float32 and _use_onednn(first)
         and tuple(weight.shape) == (1, C, 3, 3, 3)
     ):
-        whole = parts[0] if len(parts) == 1 else torch.cat(parts, 3)
+        whole = rs.join_rows(parts, rs.memory_format_of(first))
         return conv(whole, weight, bias, padding=(1, pad, 1))[:, 0]
     Ho = H - 2 + 2 * pad
     out = torch.empty(B, D, Ho, W, dtype=first.dtype, device=first.device)
-    # (B, H, W, D, C) views of the parts and their first rows: one copy per slab below.
-    views, starts, pos = [], [], 0
-    for p in parts:
-        views.append(p.permute(0, 3, 4, 2, 1))
-        starts.append(pos)
-        pos += p.shape[3]
     w = weight[0].to(first.dtype)  # (C, 3, 3, 3): channel, depth tap, row, column
     for d0 in range(0, D, BANDED_DEPTH_CHUNK):
         d1 = min(D, d0 + BANDED_DEPTH_CHUNK)
@@ -205,10 +200,11 @@ def single_output_conv3d(
             r1 = min(Ho, r0 + rows)
             h0, h1 = max(0, r0 - pad), min(H, r1 + 2 - pad)
             slab = torch.empty(B, h1 - h0, W, n_in, C, dtype=w.dtype, device=w.device)
-            for v, p0 in zip(views, starts):
-                lo, hi = max(h0, p0), min(h1, p0 + v.shape[1])
-                if lo < hi:
-                    slab[:, lo - h0:hi - h0].copy_(v[:, lo - p0:hi - p0, :, s0:s1])
+            pos = 0  # one copy per part, as (B, rows, W, D, C)
+            for piece in rs.narrow_rows(parts, h0, h1 - h0):
+                k = piece.shape[3]
+                slab[:, pos:pos + k].copy_(piece[:, :, s0:s1].permute(0, 3, 4, 2, 1))
+                pos += k
             y = conv(slab.view(B, h1 - h0, W, n_in * C).permute(0, 3, 1, 2), band, b,
                      padding=(pad, 1))
             out[:, d0:d1, r0:r1] = y[:, :, r0 - h0:r1 - h0]  # y's row j is output row h0 + j
