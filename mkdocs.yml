@@ -2,9 +2,8 @@ site_name: cvptools
 site_description: Differentiable multi-view geometry on PyTorch and Kornia, and CVP-MVSNet (cost volume pyramid MVS).
 docs_dir: docs
 strict: true
-# Internal engineering notes and the build hooks are not pages.
+# The build hooks are not pages.
 exclude_docs: |
-  dev/
   hooks/
 
 theme:
@@ -72,6 +71,7 @@ validation:
 nav:
   - Home: index.md
   - Concepts: concepts.md
+  - Design notes: design.md
   - Tutorials:
       - tutorials/index.md
       - 1. Depth sampling vs resolution: tutorials/01_depth_sampling.md
@@ -82,6 +82,7 @@ nav:
   - API reference:
       - cvptools.geometry: api/geometry.md
       - cvptools.layers: api/layers.md
+      - cvptools.engine: api/engine.md
       - cvptools.models: api/models.md
       - cvptools.losses: api/losses.md
       - cvptools.data: api/data.md

@@ -20,7 +20,7 @@ Prints each forward's time and page faults, the medians, and the median pairwise
 (baseline time / this tree's time: above 1 means this tree is faster). With
 ``--against-released`` the baseline is ``forward.released_equivalent`` (the released numerics
 on the plain ``nn.Module`` paths, fp32) instead of another tree, and the time at the released
-reference speed (DESIGN.md sec. 7 time / that ratio) is printed too. Not a test.
+reference speed (docs/design.md sec. 7 time / that ratio) is printed too. Not a test.
 """
 
 from __future__ import annotations

@@ -4,11 +4,11 @@ Every case runs in a fresh subprocess (so its peak RSS is its own), with random 
 mode under ``torch.inference_mode``, coarse M = 48 and 8 residual hypotheses. In the same
 process a bare Conv2d/Conv3d stack of known FLOPs is timed right after the network, and the
 network's achieved GFLOP/s is reported as a fraction of the stack's. Timings on a shared
-machine are noisy (DESIGN.md sec. 7: about +-30%): compare ratios measured in one run.
+machine are noisy (docs/design.md sec. 7: about +-30%): compare ratios measured in one run.
 ``--compare-to`` times another source tree (e.g. ``git archive HEAD``) case by case in the same
 run; ``--against-released`` times a stand-in for the released implementation (this package's
 legacy mode, which computes the released numerics, run through the plain ``nn.Module`` paths
-the released code uses) alternated with this code, so the released reference times of DESIGN.md
+the released code uses) alternated with this code, so the released reference times of docs/design.md
 sec. 7 can be compared as a ratio measured in one run.
 
 Usage (from the repository root)::
@@ -18,7 +18,8 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/forward.py --cases 640x480/5 --compare-to /tmp/cvptools-head
     .venv/bin/python benchmarks/forward.py --cases 640x480/5 --against-released --rounds 3
 
-This is not a test; it prints a table and the targets it meets (see benchmarks/README.md).
+This is not a test; it prints a table and the targets it meets (see benchmarks/README.md)
+and writes the results to ``benchmarks/results_forward.json`` (``--json``).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 #: name -> (width, height, views, levels)
 CASES: dict[str, tuple[int, int, int, int]] = {
@@ -45,7 +47,9 @@ COARSE_PLANES = 48
 RESIDUAL = 8
 DEPTH_RANGE = (425.0, 905.0)  # DTU-like, mm
 
-#: The released implementation on these machines (DESIGN.md sec. 7): seconds, GiB.
+#: The one current results file of this benchmark.
+RESULTS = Path(__file__).resolve().parent / "results_forward.json"
+#: The released implementation on these machines (docs/design.md sec. 7): seconds, GiB.
 RELEASED = {"160x128/3": (1.65, 0.70), "640x480/5": (12.5, 1.74), "1600x1184/5": (95.0, 7.4)}
 
 
@@ -148,11 +152,30 @@ def _peak_rss_gib() -> float:
 
 
 def _apply_channels_last(net, flag):
+    """Run the fast engine in (or out of) channels-last layout: the model resolves its engine
+    per forward, so its ``resolve_engine`` is wrapped. Trees without an engine set the old
+    per-module switches."""
     if flag is None:
         return
-    for mod in (net.feature_net, net.regularizer):
-        if hasattr(mod, "channels_last"):
-            mod.channels_last = bool(flag)
+    try:
+        import dataclasses
+
+        import cvptools.models.cvp as cvp
+        from cvptools.engine import FastEngine
+    except ImportError:
+        for mod in (net.feature_net, net.regularizer):
+            if hasattr(mod, "channels_last"):
+                mod.channels_last = bool(flag)
+        return
+    inner = cvp.resolve_engine
+
+    def resolve(name, device):
+        engine = inner(name, device)
+        if isinstance(engine, FastEngine):
+            engine = dataclasses.replace(engine, channels_last=bool(flag))
+        return engine
+
+    cvp.resolve_engine = resolve  # this worker process only
 
 
 def _calibrate(torch, net, cfg_cls, net_cls):
@@ -231,16 +254,11 @@ def accuracy_worker(spec: dict) -> dict:
 
 def released_equivalent(cfg_cls, net_cls, levels: int):
     """The stand-in for the released implementation: ``legacy=True`` (the released numerics,
-    DESIGN.md sec. 4) with the feature net and regulariser on their plain ``nn.Module`` paths
-    (``fast_inference`` off: ``nn.Conv2d``, ``nn.Conv3d`` + ``BatchNorm3d`` + ReLU as
-    released), fp32, in eval mode. Its peak RSS and time match DESIGN.md sec. 7 (session 8:
-    160x128/3 0.66-0.69 GiB, 1.2-1.5 s; 640x480/5 1.59-1.70 GiB, 9.5-13.1 s; 1600x1184/5
-    7.50-7.59 GiB, 83.5-92 s; released: 0.70 GiB, 1.65 s; 1.74, 12.5; 7.4, 95)."""
-    net = net_cls(cfg_cls(levels=levels, coarse_planes=COARSE_PLANES,
-                          residual_hypotheses=RESIDUAL, legacy=True)).eval()
-    net.feature_net.fast_inference = False
-    net.regularizer.fast_inference = False
-    return net
+    docs/design.md sec. 4) on the plain engine (``engine="plain"``: the modules' own
+    ``nn.Conv2d``, ``nn.Conv3d`` + ``BatchNorm3d`` + ReLU forwards, as released), fp32, in
+    eval mode. Its peak RSS and time match docs/design.md sec. 7 (benchmarks/HISTORY.md)."""
+    return net_cls(cfg_cls(levels=levels, coarse_planes=COARSE_PLANES,
+                           residual_hypotheses=RESIDUAL, legacy=True, engine="plain")).eval()
 
 
 def worker(spec: dict) -> dict:
@@ -271,8 +289,9 @@ def worker(spec: dict) -> dict:
     if released:
         net = released_equivalent(CVPConfig, CVPMVSNet, levels)
     else:
+        kw = {"engine": spec["engine"]} if spec.get("engine") else {}  # older trees lack it
         cfg = CVPConfig(levels=levels, coarse_planes=COARSE_PLANES,
-                        residual_hypotheses=RESIDUAL, precision=spec["precision"])
+                        residual_hypotheses=RESIDUAL, precision=spec["precision"], **kw)
         net = CVPMVSNet(cfg).eval()
         _apply_channels_last(net, spec["channels_last"])
     inputs = scene(width, height, views)
@@ -299,9 +318,7 @@ def worker(spec: dict) -> dict:
         "threads": torch.get_num_threads(),
     }
     res["gflops"] = res["flops"]["total"] / res["median_s"] / 1e9
-    cl = spec["channels_last"]
-    if cl is None:
-        cl = bool(getattr(net.regularizer, "channels_last", False))
+    cl = True if spec["channels_last"] is None else spec["channels_last"]  # the engine's default
     res.update(_bare_stack(torch, spec["precision"], cl, max(3, spec["repeats"])))
     res["fraction_of_stack"] = res["gflops"] / res["stack_gflops"]
     del out
@@ -334,7 +351,7 @@ def check_flops() -> int:
 def run_case(case, precision, args, src=None, mode="time") -> dict:
     spec = {"case": case, "precision": precision, "repeats": args.repeats,
             "threads": args.threads, "channels_last": args.channels_last, "mode": mode,
-            "allocator": args.allocator}
+            "allocator": args.allocator, "engine": args.engine}
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     if src:
         env["PYTHONPATH"] = os.path.abspath(src) + os.pathsep + env.get("PYTHONPATH", "")
@@ -398,7 +415,7 @@ def against_released(ours: list[dict], equivalent: list[dict]) -> dict | None:
     Returns the median over rounds of the per-round time ratio (equivalent / ours: each round
     runs both in one phase of the host), the pooled times and the peak-RSS ratio, and the time
     at the released reference speed: ``RELEASED time / ratio``, i.e. what this code takes when
-    the host runs the released code in DESIGN.md sec. 7's time. None when a run failed or the
+    the host runs the released code in docs/design.md sec. 7's time. None when a run failed or the
     case has no reference.
     """
     case = ours[0]["case"] if ours else None
@@ -476,7 +493,10 @@ def main(argv=None) -> int:
     p.add_argument("--precision", choices=("fp32", "bf16", "both"), default="fp32",
                    help="network precision (bf16 = CVPConfig.precision='bf16'); both = each")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
-                   help="force channels-last convolutions on/off (default: the library's)")
+                   help="run the fast engine in channels-last layout or not (default: the "
+                        "engine's, on)")
+    p.add_argument("--engine", choices=("auto", "plain", "fast"), default=None,
+                   help="CVPConfig.engine of the timed network (default: the config's, auto)")
     p.add_argument("--threads", type=int, default=2, help="torch / OpenMP threads (cores)")
     p.add_argument("--allocator", choices=("tuned", "recycle", "default"), default="tuned",
                    help="tuned: cvptools.runtime.tune_cpu_allocator() in each worker, as the "
@@ -488,9 +508,9 @@ def main(argv=None) -> int:
                         "each case also runs with it, and speed / memory ratios are printed")
     p.add_argument("--against-released", action="store_true",
                    help="also time the released-equivalent (legacy numerics on the plain "
-                        "nn.Module paths, fp32, glibc's allocator) of each case that DESIGN.md "
-                        "sec. 7 measured, alternated with this code, and report the time "
-                        "targets at the released reference speed")
+                        "nn.Module paths, fp32, glibc's allocator) of each case that "
+                        "docs/design.md sec. 7 measured, alternated with this code, and "
+                        "report the time targets at the released reference speed")
     p.add_argument("--rounds", type=int, default=1,
                    help="with --compare-to / --against-released: alternate the runs this "
                         "many times per case (a fresh worker of --repeats forwards each); "
@@ -499,7 +519,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-accuracy", action="store_true",
                    help="skip the bf16-vs-fp32 depth comparison (a separate process with "
                         "calibrated random weights: one fp32 and one bf16 forward)")
-    p.add_argument("--json", metavar="FILE", default=None, help="also write results as JSON")
+    p.add_argument("--json", metavar="FILE", default=str(RESULTS),
+                   help="where the results go as JSON (default: benchmarks/results_forward.json, "
+                        "the one current file of this benchmark; '-': not written)")
     p.add_argument("--check-flops", action="store_true",
                    help="only compare the analytic FLOP count with torch.utils.flop_counter")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -570,7 +592,7 @@ def main(argv=None) -> int:
     print("|---|---|---|")
     for name, measured, met in targets(results, released):
         print(f"| {name} | {measured} | {'-' if met is None else ('yes' if met else 'no')} |")
-    if args.json:
+    if args.json and args.json != "-":
         from cvptools._atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(

@@ -1,7 +1,7 @@
 """Depth accuracy of a checkpoint on held-out synthetic test scenes (issue 5's validation table).
 
 For each of ``--scenes`` test seeds (``cvptools.data.synthetic.TEST_SEEDS``, never used for
-training; sessions 3 and 4 chose inference settings on some of them, see the weights README)
+training; inference settings were chosen looking at some of them, see the weights README)
 or, with ``--split val``, validation seeds (``VAL_SEEDS``, the split to choose checkpoints
 and settings on), a scene is rendered at ``--size`` and the network estimates the depth of
 one reference view from it and its ``--views - 1`` best source views (pair.txt order). Metrics are
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,6 +26,9 @@ import torch
 from cvptools.data.synthetic import SPLIT_SEEDS, make_scene
 from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import depth_edge_mask, depth_metrics
+
+#: The one current results file of this benchmark.
+RESULTS = Path(__file__).resolve().parent / "results_heldout_640x480.json"
 
 
 def main() -> None:
@@ -48,13 +52,18 @@ def main() -> None:
                    help="half-width (px) of the band around GT depth discontinuities")
     p.add_argument("--edge-jump", type=float, default=10.0,
                    help="GT depth range (mm) within a band window that counts as a discontinuity")
-    p.add_argument("--json", default=None, help="write the per-scene and pooled table here")
+    p.add_argument("--json", default=str(RESULTS),
+                   help="where the per-scene and pooled table goes (default: "
+                        "benchmarks/results_heldout_640x480.json, the one current file of this "
+                        "benchmark; '-': not written)")
+    p.add_argument("--engine", default=None, choices=("auto", "plain", "fast"),
+                   help="CVPConfig.engine (default: the checkpoint's)")
     p.add_argument("--allocator", default="tuned", choices=("tuned", "default"),
                    help="tuned: cvptools.runtime.tune_cpu_allocator(), as the cvptools command "
                         "line does; default: glibc's own")
     args = p.parse_args()
     if args.allocator == "tuned":
-        try:  # absent from trees older than session 2
+        try:  # absent from older trees
             from cvptools.runtime import tune_cpu_allocator
         except ImportError:
             pass
@@ -67,6 +76,8 @@ def main() -> None:
         overrides["upsampling"] = args.upsampling
     if args.norm_stats:
         overrides["norm_stats"] = args.norm_stats
+    if args.engine:
+        overrides["engine"] = args.engine
     seeds = SPLIT_SEEDS[args.split]
     if not 1 <= args.scenes <= len(seeds):
         p.error(f"--scenes must be in 1..{len(seeds)}, got {args.scenes}")
@@ -134,7 +145,7 @@ def main() -> None:
     print(f"pixels within {args.edge_band} px of a depth jump > {args.edge_jump:g} mm: "
           f"{100 * pooled['edge_share']:.1f}% of the valid pixels, "
           f"{100 * pooled['edge_error_share']:.1f}% of the absolute error")
-    if args.json:
+    if args.json and args.json != "-":
         from cvptools._atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps({"args": vars(args), "scenes": rows,

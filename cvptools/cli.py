@@ -4,16 +4,23 @@ Each subcommand lives in ``cvptools/commands/<name>.py`` and defines ``register(
 which adds its parser and sets ``func`` (called with the parsed namespace, returns an exit
 code). User errors (``CLIError``, ``ValueError``, ``FileNotFoundError``) print one line on
 stderr and exit with status 2; nothing else is caught, so real bugs keep their traceback.
+
+The library names its own arguments in its messages (``crop must be one of ...``,
+``legacy=True needs weights= ...``); a command wraps its library calls in
+:func:`flag_errors`, which rewrites those names into the command's flags
+(``--crop must be one of ...``, ``--legacy needs --weights ...``).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 
-__all__ = ["main", "build_parser", "CLIError", "COMMANDS"]
+__all__ = ["main", "build_parser", "CLIError", "COMMANDS", "flag_errors", "name_flags"]
 
 #: Subcommand modules under ``cvptools.commands``, in the order ``--help`` lists them.
 COMMANDS = (
@@ -32,6 +39,51 @@ COMMANDS = (
 
 class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+def name_flags(message: str, flags: Mapping[str, str]) -> str:
+    """``message`` with the library argument names of ``flags`` replaced by their flags.
+
+    Two forms are rewritten, for each ``name -> flag`` of ``flags``: the name opening the
+    message (``"crop must be ..."`` -> ``"--crop must be ..."``) and ``name=value`` anywhere
+    (``"legacy=True"`` -> ``"--legacy"``, ``"weights="`` -> ``"--weights"``,
+    ``"min_views=4"`` -> ``"--min-views 4"``, ``"device='cpu'"`` -> ``"--device cpu"``).
+    Other occurrences of the words are left alone.
+
+    Args:
+        message: a library error message.
+        flags: library argument name -> command-line flag.
+    """
+    for name, flag in flags.items():
+        word = re.escape(name)
+        message = re.sub(rf"^{word}(?![\w=])", flag, message)
+
+        def keyword(m: re.Match, flag: str = flag) -> str:
+            value = m.group(1).strip("'\"")
+            return flag if value in ("", "True") else f"{flag} {value}"
+
+        message = re.sub(rf"(?<![\w./\-]){word}=('[^']*'|\"[^\"]*\"|[^\s,;:)]*)", keyword,
+                         message)
+    return message
+
+
+@contextmanager
+def flag_errors(flags: Mapping[str, str]) -> Iterator[None]:
+    """Within the block, a ``ValueError`` or ``FileNotFoundError`` whose message names an
+    argument of ``flags`` (see :func:`name_flags`) becomes a :class:`CLIError` naming the
+    flag instead; other errors pass unchanged.
+
+    Args:
+        flags: library argument name -> command-line flag.
+    """
+    try:
+        yield
+    except (ValueError, FileNotFoundError) as exc:
+        text = str(exc)
+        new = name_flags(text, flags)
+        if new == text:
+            raise
+        raise CLIError(new) from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -44,22 +45,30 @@ def _forward_module():
 
 def test_released_equivalent_runs_the_plain_modules_on_the_released_numerics():
     """The stand-in for the released code computes what legacy mode computes (checked against
-    the released outputs in tests/models), through the plain nn.Module paths."""
+    the released outputs in tests/models), on the plain engine (the nn.Module forwards)."""
     forward = _forward_module()
+    from cvptools.engine import resolve_engine
     from cvptools.models import CVPConfig, CVPMVSNet
 
     torch.manual_seed(0)
     equivalent = forward.released_equivalent(CVPConfig, CVPMVSNet, levels=2)
     assert equivalent.config.legacy is not None and not equivalent.training
+    assert equivalent.config.engine == "plain"
     assert equivalent.config.coarse_planes == forward.COARSE_PLANES
     assert equivalent.config.residual_hypotheses == forward.RESIDUAL
-    fast = CVPMVSNet(equivalent.config).eval()  # the same numerics on the inference paths
+    # the same numerics on the fast engine
+    fast = CVPMVSNet(dataclasses.replace(equivalent.config, engine="fast")).eval()
     fast.load_state_dict(equivalent.state_dict())
     inputs = forward.scene(64, 48, 3)
+    cpu = torch.device("cpu")
     with torch.inference_mode():
-        assert not equivalent.feature_net._can_run_fast()
-        assert not equivalent.regularizer._can_run_fast()
-        assert fast.feature_net._can_run_fast() and fast.regularizer._can_run_fast()
+        plain_engine = resolve_engine(equivalent.config.engine, cpu)
+        fast_engine = resolve_engine(fast.config.engine, cpu)
+        assert plain_engine.name == "plain" and fast_engine.name == "fast"
+        assert not plain_engine.takes_fast_path(equivalent.feature_net)
+        assert not plain_engine.takes_fast_path(equivalent.regularizer)
+        assert fast_engine.takes_fast_path(fast.feature_net)
+        assert fast_engine.takes_fast_path(fast.regularizer)
         plain, quick = equivalent(*inputs), fast(*inputs)
     torch.testing.assert_close(plain.depth, quick.depth, rtol=1e-4, atol=1e-3)
 

@@ -39,7 +39,7 @@ def test_mkdocs_strict_build(tmp_path):
     assert res.returncode == 0, log[-4000:]
     warnings = [line for line in log.splitlines() if re.match(r"^\S*WARNING\b", line)]
     assert not warnings, "\n".join(warnings)
-    for page in ("index.html", "concepts/index.html", "cli/index.html",
+    for page in ("index.html", "concepts/index.html", "design/index.html", "cli/index.html",
                  "tutorials/01_depth_sampling/index.html", "api/geometry/index.html"):
         assert (site / page).is_file(), page
     # The API pages were rendered from docstrings, not left as ::: directives.

@@ -90,3 +90,15 @@ def test_rejects_out_of_range_thresholds():
 def test_user_environment_wins(monkeypatch, name):
     monkeypatch.setenv(name, "131072")
     assert tune_cpu_allocator() is False
+
+
+@GLIBC
+def test_calling_again_is_harmless_and_nothing_else_is_touched():
+    """The settings are applied again on each call (no module state), and the library has no
+    other allocator hooks (no heap trimming behind the caller's back)."""
+    code = ("import cvptools.runtime as r; "
+            "assert r.tune_cpu_allocator() and r.tune_cpu_allocator(); "
+            "assert r.tune_cpu_allocator(mmap_threshold=None); "
+            "assert not hasattr(r, '_trim_heap') and not hasattr(r, '_applied')")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=120)

@@ -15,7 +15,7 @@
 # # Tutorial 1: depth sampling versus image resolution
 #
 # A plane sweep tests depth hypotheses by warping a source image onto the reference view.
-# How many hypotheses are worth testing? CVP-MVSNet's answer (DESIGN.md section 1, items 6-7):
+# How many hypotheses are worth testing? CVP-MVSNet's answer (docs/design.md section 1, items 6-7):
 # **depth samples whose projections in the source image are closer than about 0.5 px carry no
 # new information**, because the source image only holds one sample per pixel and bilinear
 # sampling merely blends neighbouring pixels in between.

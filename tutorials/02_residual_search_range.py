@@ -16,7 +16,7 @@
 #
 # Below its coarsest level CVP-MVSNet does not sweep planes. Each pixel keeps the upsampled
 # depth $d_p$ of the coarser level and searches only a small range around it. The range is
-# defined in the *source images* (DESIGN.md section 1, item 6): project the pixel's 3D point
+# defined in the *source images* (docs/design.md section 1, item 6): project the pixel's 3D point
 # into a source view, step $\pm 2$ px along the epipolar line, and intersect the two stepped
 # pixels' rays with the reference ray. The two depths bound the span $s_p$, and the $M = 8$
 # residual hypotheses $d_p + m\, s_p / M$, $m = -4 \dots 3$, are then 0.5 px apart: exactly
@@ -86,7 +86,7 @@ for lv, r in enumerate(res):
 # %% [markdown]
 # Note the asymmetry: the far bound is further from the depth than the near one, since
 # depth grows like $1/\text{disparity}$. The hypotheses themselves are placed symmetrically
-# around $d_p$ with spacing $s_p / M$ (DESIGN.md section 1, item 5).
+# around $d_p$ with spacing $s_p / M$ (docs/design.md section 1, item 5).
 #
 # ## 2. The per-pixel range map
 #

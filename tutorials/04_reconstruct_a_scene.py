@@ -55,7 +55,7 @@ from cvptools import viz
 from cvptools.data import MVSScene, read_pfm, read_ply_points
 from cvptools.data.synthetic import TEST_SEEDS, write_scene
 from cvptools.geometry import Camera
-from cvptools.pipeline import load_model, reconstruct_scene
+from cvptools.pipeline import InferSettings, ReconstructSettings, load_model, reconstruct_scene
 from cvptools.pipeline.evaluate import format_table
 
 warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm without ipywidgets
@@ -175,7 +175,8 @@ for p in sorted(OUT.rglob("*")):
 device = "cuda" if torch.cuda.is_available() else "cpu"
 model = load_model(planes=48, device=device)  # bundled weights, pyramid levels "auto"
 t0 = time.perf_counter()
-report = reconstruct_scene(SCENE, OUT, model, num_views=5, threshold=2.0, progress=False)
+settings = ReconstructSettings(InferSettings(num_views=5, progress=False), threshold=2.0)
+report = reconstruct_scene(SCENE, OUT, model, settings)
 inf = report.inference
 print(f"{len(inf.computed)} views computed, {len(inf.skipped)} reused; input "
       f"{inf.plan.size[1]}x{inf.plan.size[0]} px, {inf.plan.levels} pyramid levels")

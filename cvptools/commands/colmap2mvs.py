@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "FLAGS"]
+
+#: Library argument names of :func:`cvptools.data.colmap.colmap_to_mvsnet` -> this command's
+#: flags, for its error messages.
+FLAGS = {"overwrite": "--overwrite", "num_src": "--num-src", "num_depth": "--num-depth",
+         "relax": "--relax"}
 
 
 def register(subparsers) -> None:
@@ -42,18 +47,20 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the conversion; returns the exit status."""
+    from cvptools.cli import flag_errors
     from cvptools.data.colmap import colmap_to_mvsnet
 
-    scene = colmap_to_mvsnet(
-        args.sparse_dir,
-        args.images_dir,
-        args.out,
-        num_src=args.num_src,
-        link="symlink" if args.symlink else "copy",
-        relax=args.relax,
-        num_depth=args.num_depth,
-        overwrite=args.overwrite,
-        progress=not args.quiet,
-    )
+    with flag_errors(FLAGS):
+        scene = colmap_to_mvsnet(
+            args.sparse_dir,
+            args.images_dir,
+            args.out,
+            num_src=args.num_src,
+            link="symlink" if args.symlink else "copy",
+            relax=args.relax,
+            num_depth=args.num_depth,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+        )
     print(f"wrote {scene.num_views} views to {scene.root}", file=sys.stdout)
     return 0

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "DEMO_FLAGS"]
+
+#: Fields of :class:`~cvptools.pipeline.demo.DemoSettings` and arguments of
+#: :func:`~cvptools.pipeline.demo.run_demo` -> the flags.
+DEMO_FLAGS = {
+    "weights": "--weights", "size": "--size", "num_views": "--views", "planes": "--planes",
+    "coarse_planes": "--planes", "threshold": "--threshold", "device": "--device",
+}
 
 
 def register(subparsers) -> None:
@@ -44,12 +51,14 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo; returns the exit status."""
+    from cvptools.cli import flag_errors
     from cvptools.commands.plan import parse_size
-    from cvptools.pipeline.demo import run_demo
+    from cvptools.pipeline.demo import DemoSettings, run_demo
 
-    if args.views < 2:
-        raise ValueError(f"--views must be >= 2, got {args.views}")
-    run_demo(args.out, args.weights, parse_size(args.size), args.views, planes=args.planes,
-             device=args.device, threshold=args.threshold, overwrite=args.overwrite,
-             progress=not args.quiet)
+    size = parse_size(args.size)
+    with flag_errors(DEMO_FLAGS):
+        settings = DemoSettings(size=size, num_views=args.views, planes=args.planes,
+                                device=args.device, threshold=args.threshold,
+                                overwrite=args.overwrite, progress=not args.quiet)
+        run_demo(args.out, args.weights, settings)
     return 0

@@ -6,7 +6,14 @@ import argparse
 import json
 from pathlib import Path
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "METRIC_FLAGS"]
+
+#: Fields of :class:`~cvptools.pipeline.evaluate.CloudMetricSettings` and arguments of
+#: :func:`~cvptools.pipeline.evaluate.evaluate_dtu` -> the flags.
+METRIC_FLAGS = {
+    "threshold": "--threshold", "spacing": "--spacing", "max_dist": "--max-dist",
+    "seed": "--seed", "pattern": "--pattern",
+}
 
 _DESCRIPTION = """\
 Three kinds of evaluation (combine them freely; at least one is needed):
@@ -73,7 +80,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the evaluation; returns the exit status."""
+    from cvptools.cli import flag_errors
     from cvptools.pipeline.evaluate import (
+        CloudMetricSettings,
         evaluate_depth_dir,
         evaluate_dtu,
         evaluate_point_cloud,
@@ -83,10 +92,9 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.depth or args.ply or args.dtu_root):
         raise ValueError("nothing to evaluate: give --depth, --ply or --dtu-root (see --help)")
-    for flag, v in (("--threshold", args.threshold), ("--spacing", args.spacing),
-                    ("--max-dist", args.max_dist)):
-        if not v > 0:
-            raise ValueError(f"{flag} must be > 0, got {v}")
+    with flag_errors(METRIC_FLAGS):
+        settings = CloudMetricSettings(threshold=args.threshold, spacing=args.spacing,
+                                       max_dist=args.max_dist, seed=args.seed)
     results: dict = {}
     cloud_cols = [("accuracy", "acc [mm]", ".3f"), ("completeness", "comp [mm]", ".3f"),
                   ("overall", "overall [mm]", ".3f"), ("precision", "prec [%]", ".1f"),
@@ -120,9 +128,8 @@ def run(args: argparse.Namespace) -> int:
                     bounds = json.loads(meta.read_text()).get("bounds")
                 except ValueError:
                     raise ValueError(f"{meta}: not valid JSON") from None
-        m = evaluate_point_cloud(args.ply, gt, args.obs_mask, args.plane, bounds,
-                                 args.threshold, args.spacing, args.max_dist, args.seed,
-                                 args.error_ply)
+        m = evaluate_point_cloud(args.ply, gt, args.obs_mask, args.plane, bounds, settings,
+                                 error_ply_prefix=args.error_ply)
         results["cloud"] = m.summary()
         print(format_table({Path(args.ply).name: pct(m.summary())}, cloud_cols))
     if args.dtu_root:
@@ -131,8 +138,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.recon_dir:
             raise ValueError("--dtu-root needs --recon-dir")
         scans = args.scans or list(DTU_TEST_SCANS)
-        r = evaluate_dtu(args.recon_dir, args.dtu_root, scans, args.pattern, args.threshold,
-                         args.spacing, args.max_dist, args.seed, args.error_ply)
+        with flag_errors(METRIC_FLAGS):
+            r = evaluate_dtu(args.recon_dir, args.dtu_root, scans, settings,
+                             pattern=args.pattern, error_dir=args.error_ply)
         results["dtu"] = r
         rows = {f"scan{n}": pct(v) for n, v in r["scans"].items()}
         rows["mean"] = pct(r["mean"])

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["register", "run", "add_fusion_arguments", "fusion_from_args"]
+__all__ = ["register", "run", "add_fusion_arguments", "fusion_from_args", "FUSION_FLAGS"]
+
+#: Fields of :class:`~cvptools.pipeline.fuse.FusionParams` (and the preset) -> the flags of
+#: :func:`add_fusion_arguments`.
+FUSION_FLAGS = {
+    "preset": "--preset", "conf": "--conf", "reproj_px": "--reproj-px",
+    "rel_depth": "--rel-depth", "min_views": "--min-views", "num_src": "--num-src",
+}
 
 _DESCRIPTION = """\
 Fuse the depth maps of one inferred scene (OUT/{scene} written by `cvptools infer`, or any
@@ -39,12 +46,15 @@ def add_fusion_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def fusion_from_args(args, default_preset: str = "dtu"):
-    """The :class:`~cvptools.pipeline.fuse.FusionParams` of the flags."""
+    """The :class:`~cvptools.pipeline.fuse.FusionParams` of the flags; errors name the
+    flags."""
+    from cvptools.cli import flag_errors
     from cvptools.pipeline.fuse import fusion_params
 
-    return fusion_params(args.preset or default_preset, conf=args.conf,
-                         reproj_px=args.reproj_px, rel_depth=args.rel_depth,
-                         min_views=args.min_views, num_src=args.num_src)
+    with flag_errors(FUSION_FLAGS):
+        return fusion_params(args.preset or default_preset, conf=args.conf,
+                             reproj_px=args.reproj_px, rel_depth=args.rel_depth,
+                             min_views=args.min_views, num_src=args.num_src)
 
 
 def register(subparsers) -> None:
@@ -65,12 +75,15 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the fusion; returns the exit status."""
-    from cvptools.pipeline.fuse import fuse_depth_maps
+    from cvptools.cli import flag_errors
+    from cvptools.pipeline.fuse import FuseSettings, fuse_depth_maps
     from cvptools.pipeline.infer import resolve_device
 
     params = fusion_from_args(args)
-    r = fuse_depth_maps(args.scene_dir, args.out, params, normals=not args.no_normals,
-                        device=resolve_device(args.device), progress=not args.quiet)
+    with flag_errors({"device": "--device"}):
+        settings = FuseSettings(normals=not args.no_normals,
+                                device=resolve_device(args.device), progress=not args.quiet)
+    r = fuse_depth_maps(args.scene_dir, args.out, params, settings)
     cand = sum(v["candidates"] for v in r.per_view.values())
     print(f"{r.num_points} points from {len(r.per_view)} views ({cand} confident pixels) -> "
           f"{r.path}")

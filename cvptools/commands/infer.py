@@ -3,9 +3,29 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from cvptools.pipeline.infer import InferSettings
 
 __all__ = ["register", "run", "add_model_arguments", "add_input_arguments", "model_from_args",
-           "size_from_args"]
+           "size_from_args", "settings_from_args", "MODEL_FLAGS", "INPUT_FLAGS"]
+
+#: Arguments of :func:`~cvptools.pipeline.infer.load_model` (and the
+#: :class:`~cvptools.models.CVPConfig` fields it sets) -> the flags of
+#: :func:`add_model_arguments`.
+MODEL_FLAGS = {
+    "weights": "--weights", "legacy": "--legacy", "levels": "--levels", "planes": "--planes",
+    "coarse_planes": "--planes", "precision": "--precision", "upsampling": "--upsampling",
+    "device": "--device",
+}
+
+#: Fields of :class:`~cvptools.pipeline.infer.InferSettings` -> the flags of
+#: :func:`add_input_arguments`.
+INPUT_FLAGS = {
+    "num_views": "--views", "size": "--size", "crop": "--crop", "overwrite": "--overwrite",
+    "device": "--device",
+}
 
 _DESCRIPTION = """\
 Estimate a depth map and a confidence map for every reference view of SCENE_OR_DATASET:
@@ -75,14 +95,30 @@ def size_from_args(args) -> tuple[int, int] | None:
     return h, w
 
 
+def settings_from_args(args: argparse.Namespace) -> InferSettings:
+    """The :class:`~cvptools.pipeline.infer.InferSettings` of the input flags (``device``
+    left None: :func:`model_from_args` resolves it); errors name the flags."""
+    from cvptools.cli import flag_errors
+    from cvptools.pipeline.infer import InferSettings
+
+    with flag_errors(INPUT_FLAGS):
+        return InferSettings(num_views=args.views, size=size_from_args(args), crop=args.crop,
+                             overwrite=args.overwrite, progress=not args.quiet,
+                             weights_name=args.weights)
+
+
 def model_from_args(args):
-    """``(model, device, rank, world_size)`` from the network flags and torchrun's env."""
+    """``(model, device, rank, world_size)`` from the network flags and torchrun's env;
+    errors name the flags."""
+    from cvptools.cli import flag_errors
     from cvptools.pipeline.infer import distributed_env, load_model, resolve_device
 
     rank, world, local = distributed_env()
-    device = resolve_device(args.device, local)
-    model = load_model(args.weights, args.legacy, args.levels, args.planes, args.precision,
-                       device, upsampling=getattr(args, "upsampling", None))
+    with flag_errors(MODEL_FLAGS):
+        device = resolve_device(args.device, local)
+        model = load_model(args.weights, legacy=args.legacy, levels=args.levels,
+                           planes=args.planes, precision=args.precision, device=device,
+                           upsampling=getattr(args, "upsampling", None))
     return model, device, rank, world
 
 
@@ -103,15 +139,18 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run inference; returns the exit status."""
+    import dataclasses
+
+    from cvptools.cli import flag_errors
     from cvptools.pipeline.infer import infer_scene, open_scenes
 
-    size = size_from_args(args)
+    settings = settings_from_args(args)  # the flags first, then the scenes, then the network
     scenes = open_scenes(args.scene)  # validate every scene before loading the network
     model, device, rank, world = model_from_args(args)
+    settings = dataclasses.replace(settings, device=device)
     for scene in scenes:
-        r = infer_scene(scene, args.out, model, args.views, size, args.crop, device,
-                        args.overwrite, rank, world, not args.quiet,
-                        weights_name=args.weights)
+        with flag_errors(INPUT_FLAGS):
+            r = infer_scene(scene, args.out, model, settings, rank=rank, world_size=world)
         if rank == 0:
             h, w = r.plan.size
             speed = f", {r.seconds_per_view:.2f} s/view" if r.computed else ""

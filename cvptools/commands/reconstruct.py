@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["register", "run", "print_reports"]
+__all__ = ["register", "run", "print_reports", "EVAL_FLAGS"]
+
+#: Evaluation fields of :class:`~cvptools.pipeline.reconstruct.ReconstructSettings` -> flags.
+EVAL_FLAGS = {"threshold": "--threshold", "dtu_eval": "--dtu-eval"}
 
 _DESCRIPTION = """\
 Run `cvptools infer` on every scene of SCENE_OR_DATASET, fuse each scene into OUT/{scene}.ply
@@ -63,24 +66,28 @@ def print_reports(reports: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the reconstruction; returns the exit status."""
-    from cvptools.commands.fuse import fusion_from_args
-    from cvptools.commands.infer import model_from_args, size_from_args
-    from cvptools.pipeline.infer import open_scenes
-    from cvptools.pipeline.reconstruct import reconstruct_scenes
+    import dataclasses
 
-    size = size_from_args(args)
+    from cvptools.cli import flag_errors
+    from cvptools.commands.fuse import fusion_from_args
+    from cvptools.commands.infer import INPUT_FLAGS, model_from_args, settings_from_args
+    from cvptools.pipeline.infer import open_scenes
+    from cvptools.pipeline.reconstruct import ReconstructSettings, reconstruct_scenes
+
+    infer = settings_from_args(args)  # the flags first, then the scenes, then the network
     fusion = None
     if args.preset or any(v is not None for v in (args.conf, args.reproj_px, args.rel_depth,
                                                   args.min_views, args.num_src)):
         fusion = fusion_from_args(args)
+    with flag_errors(EVAL_FLAGS):
+        settings = ReconstructSettings(infer, fusion=fusion, evaluate=not args.no_eval,
+                                       threshold=args.threshold, dtu_eval=args.dtu_eval)
     scenes = open_scenes(args.scene)  # validate every scene before loading the network
     model, device, rank, world = model_from_args(args)
-    reports = reconstruct_scenes(
-        scenes, args.out, model, num_views=args.views, size=size, crop=args.crop,
-        device=device, overwrite=args.overwrite, fusion=fusion, evaluate=not args.no_eval,
-        threshold=args.threshold, dtu_eval=args.dtu_eval, rank=rank, world_size=world,
-        progress=not args.quiet, weights_name=args.weights,
-    )
+    settings = dataclasses.replace(settings, infer=dataclasses.replace(infer, device=device))
+    with flag_errors({**INPUT_FLAGS, **EVAL_FLAGS}):
+        reports = reconstruct_scenes(scenes, args.out, model, settings, rank=rank,
+                                     world_size=world)
     if rank == 0:
         print_reports(reports)
     return 0

@@ -6,7 +6,7 @@ import argparse
 
 from cvptools.training.config import add_config_arguments, config_from_args, config_overrides
 
-__all__ = ["register", "run", "add_arguments", "DESCRIPTION"]
+__all__ = ["register", "run", "add_arguments", "given_flags", "DESCRIPTION"]
 
 DESCRIPTION = (
     "Train CVP-MVSNet on DTU (training layout), MVSNet-layout folders or synthetic scenes. "
@@ -31,27 +31,42 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def given_flags(args: argparse.Namespace) -> dict[str, str]:
+    """The :class:`~cvptools.training.config.TrainConfig` fields given as flags on the command
+    line -> those flags (``num_views`` -> ``--num-views``), plus ``resume`` and ``out``.
+
+    Errors about fields that came from ``--config FILE`` or the defaults keep the field name.
+    """
+    flags = {name: "--" + name.replace("_", "-") for name in config_overrides(args)}
+    return {**flags, "resume": "--resume", "out": "--out"}
+
+
 def run(args: argparse.Namespace) -> int:
-    from cvptools.cli import CLIError
+    from cvptools.cli import CLIError, flag_errors, name_flags
     from cvptools.training.loop import Trainer, TrainingDiverged
 
+    with flag_errors(given_flags(args)):
+        trainer = _trainer(args, Trainer)
+    try:
+        result = trainer.fit()
+    except TrainingDiverged as exc:
+        raise CLIError(name_flags(str(exc), {"lr": "--lr", "grad_clip": "--grad-clip"})) from None
+    if result.interrupted == "SIGINT":
+        return 130
+    if result.interrupted is not None:
+        return 143
+    return 0
+
+
+def _trainer(args: argparse.Namespace, trainer_cls):
+    """The trainer of the parsed flags (a new run, or ``--resume``)."""
     if args.resume is not None:
         overrides = config_overrides(args)
         if args.config:
             from cvptools.training.config import load_config
 
             overrides = {**load_config(args.config).to_dict(), **overrides}
-        trainer = Trainer(None, args.out, resume=args.resume, overrides=overrides,
-                          progress=not args.no_progress, quiet=args.quiet)
-    else:
-        trainer = Trainer(config_from_args(args), args.out, progress=not args.no_progress,
-                          quiet=args.quiet)
-    try:
-        result = trainer.fit()
-    except TrainingDiverged as exc:
-        raise CLIError(str(exc)) from None
-    if result.interrupted == "SIGINT":
-        return 130
-    if result.interrupted is not None:
-        return 143
-    return 0
+        return trainer_cls(None, args.out, resume=args.resume, overrides=overrides,
+                           progress=not args.no_progress, quiet=args.quiet)
+    return trainer_cls(config_from_args(args), args.out, progress=not args.no_progress,
+                       quiet=args.quiet)

@@ -5,7 +5,7 @@ ray marching plus false-position refinement), oriented boxes and spheres (both a
 Textures are mip-mapped images sampled trilinearly (level chosen from the pixel footprint), so
 renders of one scene at different resolutions or from different views stay consistent.
 
-Conventions (DESIGN.md section 3): pixel centres are integers; extrinsics are 4x4
+Conventions (docs/design.md section 3): pixel centres are integers; extrinsics are 4x4
 world-to-camera (OpenCV axes); a pixel's ray is ``C + t d`` with ``d = R^T K^-1 (u, v, 1)``, so
 its camera-frame z is 1 and the ray parameter ``t`` of a hit *is* the depth. Units: mm.
 """

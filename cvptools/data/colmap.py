@@ -3,8 +3,8 @@
 COLMAP stores world-to-camera poses as a unit quaternion ``qvec = (qw, qx, qy, qz)`` and a
 translation ``tvec`` (OpenCV axes, the same as cvptools). Its pixel convention differs from
 cvptools': COLMAP puts the *corner* of the image at (0, 0), so the centre of the top-left pixel
-is (0.5, 0.5), whereas cvptools puts pixel centres at integers (DESIGN.md section 3). Hence the
-principal point converts as ``cx_cvptools = cx_colmap - 0.5`` (same for y), done by
+is (0.5, 0.5), whereas cvptools puts pixel centres at integers (docs/design.md section 3). Hence
+the principal point converts as ``cx_cvptools = cx_colmap - 0.5`` (same for y), done by
 :meth:`ColmapCamera.intrinsics` and by the writer of :func:`colmap_to_mvsnet`.
 
 File layouts follow COLMAP's documented formats: ``cameras``, ``images``, ``points3D`` as
@@ -574,7 +574,7 @@ def view_selection_scores(
     ``score(i, j) = sum over points seen by both of G(theta)``, with ``theta`` the
     triangulation angle (degrees) between the rays from the point to the two camera centres
     and ``G(theta) = exp(-(theta - theta0)^2 / (2 sigma1^2))`` for ``theta <= theta0``, else
-    ``exp(-(theta - theta0)^2 / (2 sigma2^2))`` (DESIGN.md section 5).
+    ``exp(-(theta - theta0)^2 / (2 sigma2^2))`` (docs/design.md section 5).
 
     Args:
         centers: ``(V, 3)`` camera centres.
@@ -770,7 +770,7 @@ def colmap_to_mvsnet(
     for d in (img_out, cam_out):
         if d.is_dir() and any(d.iterdir()) and not overwrite:
             raise ValueError(
-                f"{d}: exists and is not empty; pass overwrite=True (--overwrite) to replace "
+                f"{d}: exists and is not empty; pass overwrite=True to replace "
                 "the scene"
             )
     img_out.mkdir(parents=True, exist_ok=True)

@@ -41,7 +41,7 @@ DTU_TRAIN_SCANS = (
 )
 #: DTU validation scans of the MVSNet split (18 scans).
 DTU_VAL_SCANS = (3, 5, 17, 21, 28, 35, 37, 38, 40, 43, 56, 59, 66, 67, 82, 86, 106, 117)
-#: DTU evaluation scans (22 scans, the list every paper reports on; DESIGN.md section 6).
+#: DTU evaluation scans (22 scans, the list every paper reports on; docs/design.md section 6).
 DTU_TEST_SCANS = (
     1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 33, 34, 48, 49, 62, 75, 77, 110, 114, 118,
 )

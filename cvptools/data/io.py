@@ -1,7 +1,7 @@
 """Readers and writers of the MVSNet formats: PFM depth maps, ``cam.txt``, ``pair.txt``, images.
 
-Conventions (DESIGN.md sections 3 and 5): extrinsics are 4x4 world-to-camera matrices (OpenCV
-axes), intrinsics are in pixels with integer pixel centres, depth is camera-frame z in the
+Conventions (docs/design.md sections 3 and 5): extrinsics are 4x4 world-to-camera matrices
+(OpenCV axes), intrinsics are in pixels with integer pixel centres, depth is camera-frame z in the
 scene's unit. Every writer is atomic (a temporary file beside the target, renamed onto it), so
 an interrupted write never leaves a half-written file. Every reader raises ``FileNotFoundError``
 for a missing file and ``ValueError`` naming the file (and line, for text formats) for a

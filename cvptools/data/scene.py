@@ -1,6 +1,6 @@
 """One multi-view scene in MVSNet layout, and the sample dicts the network consumes.
 
-Layout of a scene folder (DESIGN.md section 5)::
+Layout of a scene folder (docs/design.md section 5)::
 
     root/images/{id:08d}.jpg|.jpeg|.png    the views
     root/cams/{id:08d}_cam.txt             their cameras (world-to-camera, K in pixels)

@@ -452,7 +452,7 @@ def _dtu_lights(seed: int, num_lights: int = 7) -> list[Light]:
 # ----------------------------------------------------------------------- pairs, GT points
 def pair_score(theta_deg: torch.Tensor, theta0: float = 5.0, sigma1: float = 1.0,
                sigma2: float = 10.0) -> torch.Tensor:
-    """MVSNet's view-selection weight of a triangulation angle (DESIGN.md section 5).
+    """MVSNet's view-selection weight of a triangulation angle (docs/design.md section 5).
 
     ``exp(-(θ-θ0)^2 / (2 σ1^2))`` for ``θ <= θ0`` else ``exp(-(θ-θ0)^2 / (2 σ2^2))``: angles
     of about 4-15 degrees score best.

@@ -20,14 +20,26 @@ from cvptools.geometry.sampling import (
     pyramid_sizes,
 )
 from cvptools.geometry.warping import (
+    OUTSIDE_GRID,
+    check_hypotheses,
+    pixel_to_grid,
     plane_sweep_homographies,
+    project_rays,
     project_reference_rays,
+    reference_rays,
     relative_projection,
+    sample_along_rays,
     warp_to_reference,
 )
 
 __all__ = [
     "DEPTH_EPS",
+    "OUTSIDE_GRID",
+    "check_hypotheses",
+    "pixel_to_grid",
+    "project_rays",
+    "reference_rays",
+    "sample_along_rays",
     "Camera",
     "look_at",
     "EpipolarGeometry",

@@ -1,6 +1,6 @@
 """Batched pinhole cameras with the package's half-pixel resizing rule.
 
-Conventions (DESIGN.md section 3): pixel centres are integers, extrinsics are 4x4
+Conventions (docs/design.md section 3): pixel centres are integers, extrinsics are 4x4
 world-to-camera matrices with OpenCV axes (x right, y down, z forward), depth is z along the
 optical axis in the scene's unit.
 """

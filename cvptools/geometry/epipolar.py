@@ -8,8 +8,8 @@ reference ray exactly, at the depth
 
     d(q) = ((q b_z - b_xy) . e) / ((a_xy - q a_z) . e),    a = A p,
 
-where ``e`` is the line's direction. This closed form is the ray intersection of DESIGN.md
-section 1 item 6, without iteration.
+where ``e`` is the line's direction. This closed form is the ray intersection of
+docs/design.md section 1, item 6, without iteration.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 
 from cvptools._validation import check_batch, check_same_device, check_shape, check_tensor
 from cvptools.geometry.camera import DEPTH_EPS, Camera
-from cvptools.geometry.warping import _reference_rays
+from cvptools.geometry.warping import project_rays, reference_rays
 
 __all__ = [
     "EpipolarGeometry",
@@ -81,15 +81,12 @@ def epipolar_geometry(depth: torch.Tensor, ref: Camera, src: Camera) -> Epipolar
     """
     check_tensor(depth, "depth")
     _check_depth(depth, ref)
-    a, b = _reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
+    a, b = reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
     bb = b[:, None, None, :]
     good_depth = torch.isfinite(depth) & (depth > 0)
     d = torch.where(good_depth, depth, torch.ones_like(depth))
-    x = d.unsqueeze(-1) * a + bb
-    z = x[..., 2]
-    front = z > DEPTH_EPS
-    z_safe = torch.where(front, z, torch.ones_like(z))
-    pixels = x[..., :2] / z_safe.unsqueeze(-1)
+    pixels, front = project_rays(d.unsqueeze(1), a, b)
+    pixels, front = pixels[:, 0], front[:, 0]
     # d/dd of the projection is (a_xy b_z - b_xy a_z) / z^2: its sign is that of the numerator.
     tangent = a[..., :2] * bb[..., 2:] - bb[..., :2] * a[..., 2:]
     norm = tangent.norm(dim=-1)

@@ -12,15 +12,21 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import convert_points_to_homogeneous, normalize_pixel_coordinates
+from kornia.geometry.conversions import convert_points_to_homogeneous
 
 from cvptools._validation import check_batch, check_positive, check_same_device, check_shape
 from cvptools.geometry.camera import DEPTH_EPS, Camera
 
 __all__ = [
-    "relative_projection",
+    "OUTSIDE_GRID",
+    "check_hypotheses",
+    "pixel_to_grid",
     "plane_sweep_homographies",
+    "project_rays",
     "project_reference_rays",
+    "reference_rays",
+    "relative_projection",
+    "sample_along_rays",
     "warp_to_reference",
 ]
 
@@ -81,17 +87,169 @@ def plane_sweep_homographies(ref: Camera, src: Camera, depths: torch.Tensor) -> 
     return A.unsqueeze(1) + outer.unsqueeze(1) / depths.to(A.dtype)[..., None, None]
 
 
-def _check_hypotheses(depth_hypotheses: torch.Tensor, B: int, H: int, W: int) -> torch.Tensor:
+def check_hypotheses(
+    depth_hypotheses: torch.Tensor, batch: int, height: int, width: int, positive: bool = True
+) -> torch.Tensor:
+    """Check depth hypotheses and broadcast plane depths to per-pixel form.
+
+    Args:
+        depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
+        batch: expected ``B``.
+        height: reference image height ``H``.
+        width: reference image width ``W``.
+        positive: also require every depth > 0 (``ValueError`` otherwise).
+
+    Returns:
+        ``(B, M, H, W)`` hypotheses (planes as a broadcast view, no copy).
+    """
     if depth_hypotheses.dim() == 2:
         check_shape(depth_hypotheses, "depth_hypotheses", ("B", "M"))
     else:
-        check_shape(depth_hypotheses, "depth_hypotheses", ("B", "M", H, W))
-    check_batch(B, depth_hypotheses.shape[0], "depth_hypotheses")
-    check_positive(depth_hypotheses.detach(), "depth_hypotheses")
+        check_shape(depth_hypotheses, "depth_hypotheses", ("B", "M", height, width))
+    check_batch(batch, depth_hypotheses.shape[0], "depth_hypotheses")
+    if positive:
+        check_positive(depth_hypotheses.detach(), "depth_hypotheses")
     if depth_hypotheses.dim() == 2:
-        # Planes are constant per-pixel hypotheses: a broadcast view, no copy.
-        depth_hypotheses = depth_hypotheses[:, :, None, None].expand(-1, -1, H, W)
+        depth_hypotheses = depth_hypotheses[:, :, None, None].expand(-1, -1, height, width)
     return depth_hypotheses
+
+
+def pixel_to_grid(
+    height: int, width: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+) -> torch.Tensor:
+    """The ``(3, 3)`` map from homogeneous pixels of a ``height x width`` image to
+    ``grid_sample``'s normalised coordinates with ``align_corners=True``.
+
+    ``[[2 / (W - 1), 0, -1], [0, 2 / (H - 1), -1], [0, 0, 1]]`` (``W - 1`` clamped to 1e-8 as
+    in kornia's ``normalize_pixel_coordinates``, so a 1-px image maps pixel 0 to -1): pixel
+    ``(u, v)`` lies in ``[-1, 1]^2`` exactly when it is inside ``[0, W - 1] x [0, H - 1]``.
+    """
+    sx = 2.0 / max(width - 1, 1e-8)
+    sy = 2.0 / max(height - 1, 1e-8)
+    return torch.tensor(
+        [[sx, 0.0, -1.0], [0.0, sy, -1.0], [0.0, 0.0, 1.0]], dtype=dtype, device=device
+    )
+
+
+def reference_rays(
+    ref: Camera,
+    src: Camera,
+    dtype: torch.dtype | None = None,
+    pixels: torch.Tensor | None = None,
+    normalized: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per reference pixel ``p`` the ray ``A p`` and the offset ``b`` of
+    :func:`relative_projection`: ``p`` at depth ``d`` projects to the homogeneous source
+    pixel ``d A p + b``.
+
+    Args:
+        ref: reference cameras ``(B,)``; their image size ``(H, W)`` defines the pixel grid.
+        src: source cameras ``(B,)``.
+        dtype: dtype of the result (the cameras' by default).
+        pixels: optional ``(B, P)`` flat reference pixel indices ``v W + u``: rays of those
+            pixels only.
+        normalized: premultiply by :func:`pixel_to_grid` of the source image, so the
+            projection divided by its last entry is directly a ``grid_sample`` coordinate
+            (``align_corners=True``); the last entry stays the source depth.
+
+    Returns:
+        ``rays`` ``(B, H, W, 3)`` (``(B, P, 3)`` with ``pixels``) and ``offset`` ``(B, 3)``.
+    """
+    A, b = relative_projection(ref, src)
+    dtype = A.dtype if dtype is None else dtype
+    A, b = A.to(dtype), b.to(dtype)
+    if normalized:
+        N = pixel_to_grid(src.height, src.width, dtype, A.device)
+        A, b = N @ A, b @ N.T
+    grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
+    if pixels is None:
+        return torch.einsum("bij,hwj->bhwi", A, grid), b
+    return torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels]), b
+
+
+def project_rays(
+    depth: torch.Tensor, rays: torch.Tensor, offset: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project depths along rays of :func:`reference_rays`.
+
+    Args:
+        depth: ``(B, M, *S)`` depths along each ray (``S`` the rays' pixel shape).
+        rays: ``(B, *S, 3)``.
+        offset: ``(B, 3)``.
+
+    Returns:
+        ``xy`` ``(B, M, *S, 2)``: source pixels (or grid coordinates for normalised rays), and
+        ``front`` ``(B, M, *S)`` bool, the point lies in front of the source camera
+        (depth > :data:`~cvptools.geometry.DEPTH_EPS`). Where ``front`` is False ``xy`` is
+        finite garbage (divided by 1 instead of the depth): mask it before use.
+    """
+    lead = (slice(None),) + (None,) * (rays.dim() - 1)
+    x = torch.addcmul(offset[lead], depth.unsqueeze(-1), rays.unsqueeze(1))
+    z = x[..., 2]
+    front = z > DEPTH_EPS
+    # Dividing by 1 behind the camera keeps xy and its gradient finite (0 * inf is NaN).
+    z_safe = torch.where(front, z, torch.ones_like(z))
+    return x[..., :2] / z_safe.unsqueeze(-1), front
+
+
+#: ``grid_sample`` coordinate given to invalid samples: all four bilinear taps fall outside
+#: any image of width and height >= 2, so zero padding makes such a sample exactly 0.
+OUTSIDE_GRID = -4.0
+
+
+def sample_along_rays(
+    src_features: torch.Tensor,
+    rays: torch.Tensor,
+    offset: torch.Tensor,
+    depth: torch.Tensor,
+    align_corners: bool = True,
+    zero_outside: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear samples of source features at the projections of depths along normalised rays.
+
+    The one sampling rule of the package (:func:`warp_to_reference`, the cost volume and the
+    candidate scoring all call it): grid coordinates from :func:`reference_rays` with
+    ``normalized=True``, zero padding.
+
+    Args:
+        src_features: ``(B, C, H_s, W_s)``.
+        rays: ``(B, h, w, 3)`` normalised rays (:func:`reference_rays`, ``normalized=True``).
+        offset: ``(B, 3)`` their offset.
+        depth: ``(B, M, h, w)`` depths (scene unit).
+        align_corners: ``True`` reads pixel ``x`` at ``x`` (the package convention).
+            ``False`` is the released implementation's rule (docs/design.md sec. 4.2): the
+            same coordinates sampled with ``align_corners=False``, so pixel ``x`` is read at
+            ``x W / (W - 1) - 0.5``.
+        zero_outside: invalid samples are exactly 0. ``False`` keeps what the zero-padded
+            bilinear read gives for points in front of the camera but outside the image (the
+            released code has no validity mask); points behind the camera are 0 either way.
+
+    Returns:
+        ``volume`` ``(B, C, M, h, w)`` and ``valid`` ``(B, M, h, w)`` bool: the point is in
+        front of the source camera and the position read lies inside
+        ``[0, W_s - 1] x [0, H_s - 1]``.
+    """
+    B, _, Hs, Ws = src_features.shape
+    M, h, w = depth.shape[1:]
+    grid, front = project_rays(depth, rays, offset)
+    if align_corners:
+        inside = grid.abs().amax(-1) <= 1
+    else:  # read position x W / (W - 1) - 0.5 inside [0, W - 1]  <=>  |g| <= 1 - 1 / W
+        limit = grid.new_tensor([1 - 1 / Ws, 1 - 1 / Hs])
+        inside = (grid.abs() <= limit).all(-1)
+    valid = inside & front
+    blank = ~(valid if zero_outside else front)
+    if grid.requires_grad:
+        grid = grid.masked_fill(blank.unsqueeze(-1), OUTSIDE_GRID)
+    else:
+        grid = grid.masked_fill_(blank.unsqueeze(-1), OUTSIDE_GRID)
+    volume = F.grid_sample(
+        src_features, grid.to(src_features.dtype).reshape(B, M * h, w, 2), mode="bilinear",
+        padding_mode="zeros", align_corners=align_corners,
+    ).view(B, -1, M, h, w)
+    if Hs < 2 or Ws < 2:  # a 1-px wide image reads its one column at any coordinate
+        volume = volume * (~blank).unsqueeze(1).to(volume.dtype)
+    return volume, valid
 
 
 def project_reference_rays(
@@ -112,79 +270,19 @@ def project_reference_rays(
     B = _check_pair(ref, src)
     H, W = ref.image_size
     check_same_device(("ref", ref.intrinsics), ("depth_hypotheses", depth_hypotheses))
-    d = _check_hypotheses(depth_hypotheses, B, H, W)
-    rays, b = _reference_rays(ref, src, d.dtype)
-    pix, front = _project_rays(d, rays, b)
+    d = check_hypotheses(depth_hypotheses, B, H, W)
+    rays, b = reference_rays(ref, src, d.dtype)
+    pix, front = project_rays(d, rays, b)
     pix = torch.where(front.unsqueeze(-1), pix, torch.full_like(pix, -1e4))
     return pix, front
 
 
-def _reference_rays(
-    ref: Camera, src: Camera, dtype: torch.dtype, at: torch.Tensor | None = None
-) -> tuple[torch.Tensor, ...]:
-    """``(A p, b)``: ``(B, H, W, 3)`` per reference pixel ``p`` and ``(B, 3)`` (module doc);
-    with ``at`` ``(B, P)`` flat pixel indices (``v W + u``), ``(B, P, 3)`` for those only."""
-    A, b = relative_projection(ref, src)
-    A, b = A.to(dtype), b.to(dtype)
-    grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
-    if at is None:
-        return torch.einsum("bij,hwj->bhwi", A, grid), b
-    return torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[at]), b
-
-
-def _normalized_reference_rays(
-    ref: Camera, src: Camera, dtype: torch.dtype
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_reference_rays` followed by ``N``, the map from source pixels to
-    ``grid_sample``'s normalised coordinates (``align_corners=True``):
-    ``N = [[2 / (W_s - 1), 0, -1], [0, 2 / (H_s - 1), -1], [0, 0, 1]]``.
-
-    Projecting with these rays gives normalised coordinates directly, inside ``[-1, 1]^2``
-    exactly where the pixel is inside ``[0, W_s - 1] x [0, H_s - 1]`` (up to rounding); the
-    last entry is still the source depth. Needs ``H_s, W_s >= 2``.
-    """
-    Hs, Ws = src.image_size
-    rays, b = _reference_rays(ref, src, dtype)
-    N = torch.tensor(
-        [[2.0 / (Ws - 1), 0.0, -1.0], [0.0, 2.0 / (Hs - 1), -1.0], [0.0, 0.0, 1.0]],
-        dtype=dtype, device=rays.device,
-    )
-    return rays @ N.T, b @ N.T
-
-
-def _project_to_grid(
-    depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``grid_sample`` coordinates ``(B, M, h, w, 2)`` and validity ``(B, M, h, w)`` of depths
-    ``(B, M, h, w)`` along rays ``(B, h, w, 3)`` / ``(B, 3)`` from
-    :func:`_normalized_reference_rays`: valid where in front of the source camera and inside
-    ``[-1, 1]^2`` (the source image); invalid points get finite or non-finite garbage."""
-    x = torch.addcmul(b[:, None, None, None, :], depth.unsqueeze(-1), rays.unsqueeze(1))
-    z = x[..., 2]
-    grid = x[..., :2] / z.unsqueeze(-1)
-    return grid, (grid.abs().amax(-1) <= 1) & (z > DEPTH_EPS)
-
-
-def _project_rays(
-    depth: torch.Tensor, rays: torch.Tensor, b: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Source pixels ``(B, M, h, w, 2)`` and in-front mask of depths ``(B, M, h, w)`` along
-    ``rays`` ``(B, h, w, 3)``; pixels of points behind the source camera are finite garbage."""
-    x = depth.unsqueeze(-1) * rays.unsqueeze(1) + b[:, None, None, None, :]  # (B, M, h, w, 3)
-    z = x[..., 2]
-    front = z > DEPTH_EPS
-    z_safe = torch.where(front, z, torch.ones_like(z))
-    return x[..., :2] / z_safe.unsqueeze(-1), front
-
-
-def _inside_source(pix: torch.Tensor, front: torch.Tensor, Hs: int, Ws: int) -> torch.Tensor:
-    """Valid samples: in front of the source camera and inside ``[0, Ws-1] x [0, Hs-1]``."""
-    u, v = pix[..., 0], pix[..., 1]
-    return front & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
-
-
 def warp_to_reference(
-    src_features: torch.Tensor, ref: Camera, src: Camera, depth_hypotheses: torch.Tensor
+    src_features: torch.Tensor,
+    ref: Camera,
+    src: Camera,
+    depth_hypotheses: torch.Tensor,
+    align_corners: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp source features onto the reference pixel grid at each depth hypothesis.
 
@@ -200,6 +298,7 @@ def warp_to_reference(
         ref: reference cameras ``(B,)`` with image size ``(H, W)`` (the output grid).
         src: source cameras ``(B,)`` with image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` or ``(B, M, H, W)`` depths (> 0, scene unit).
+        align_corners: see :func:`sample_along_rays` (``False``: the released sampling rule).
 
     Returns:
         ``volume`` ``(B, C, M, H, W)`` and ``valid`` ``(B, M, H, W)`` (bool).
@@ -211,18 +310,8 @@ def warp_to_reference(
     check_shape(src_features, "src_features", ("B", "C", src.height, src.width))
     check_batch(B, src_features.shape[0], "src_features")
     check_same_device(("src_features", src_features), ("ref", ref.intrinsics))
+    check_same_device(("ref", ref.intrinsics), ("depth_hypotheses", depth_hypotheses))
     H, W = ref.image_size
-    Hs, Ws = src.image_size
-    pix, front = project_reference_rays(ref, src, depth_hypotheses)
-    M = pix.shape[1]
-    valid = _inside_source(pix, front, Hs, Ws)
-    norm = normalize_pixel_coordinates(pix, Hs, Ws).to(src_features.dtype)
-    sampled = F.grid_sample(
-        src_features,
-        norm.reshape(B, M * H, W, 2),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=True,
-    )
-    volume = sampled.view(B, -1, M, H, W) * valid.unsqueeze(1).to(sampled.dtype)
-    return volume, valid
+    d = check_hypotheses(depth_hypotheses, B, H, W)
+    rays, offset = reference_rays(ref, src, d.dtype, normalized=True)
+    return sample_along_rays(src_features, rays, offset, d, align_corners=align_corners)

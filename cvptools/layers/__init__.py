@@ -21,7 +21,11 @@ from cvptools.layers.pyramid import (
     image_pyramid,
 )
 from cvptools.layers.regression import DepthRegression, soft_argmax_depth, window_confidence
-from cvptools.layers.regularization import ConvBnReLU3d, CostRegularization3D
+from cvptools.layers.regularization import (
+    ConvBnReLU3d,
+    CostRegularization3D,
+    per_sample_batch_stats,
+)
 
 __all__ = [
     "DEFAULT_FEATURE_CHANNELS",
@@ -36,6 +40,7 @@ __all__ = [
     "VarianceCostVolume",
     "downsample_image",
     "image_pyramid",
+    "per_sample_batch_stats",
     "plane_hypotheses",
     "residual_hypotheses",
     "select_depth_candidates",

@@ -13,13 +13,12 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import _inside_source, _project_rays, _reference_rays
-from cvptools.layers.cost_volume import _source_views
+from cvptools.geometry.warping import reference_rays, sample_along_rays
+from cvptools.layers.cost_volume import source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
 
@@ -198,7 +197,7 @@ def _views(src_features, srcs: Camera, C: int) -> list[torch.Tensor]:
     B, N = srcs.batch_shape
     if isinstance(src_features, torch.Tensor):
         check_shape(src_features, "src_features", (B, N, C, srcs.height, srcs.width))
-    return list(_source_views(src_features, B, C, srcs))  # checks a sequence's views
+    return list(source_views(src_features, B, C, srcs))  # checks a sequence's views
 
 
 def _best_views_cost(
@@ -222,19 +221,15 @@ def _best_views_cost(
     per_view = torch.empty(B, len(views), K, P, device=depth.device)
     chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
     for i, feat in enumerate(views):
-        src = srcs.view(i)
-        Hs, Ws = src.image_size
-        rays, b = _reference_rays(ref, src, depth.dtype, at)  # (B, P, 3), (B, 3)
-        for p0 in range(0, P, chunk):
+        rays, b = reference_rays(ref, srcs.view(i), depth.dtype, at, normalized=True)
+        for p0 in range(0, P, chunk):  # the gathered pixels as one row: (B, K, 1, p) depths
             p1 = min(P, p0 + chunk)
-            pix, front = _project_rays(depth[:, :, None, p0:p1], rays[:, None, p0:p1], b)
-            valid = _inside_source(pix, front, Hs, Ws)[:, :, 0]  # (B, K, p)
-            norm = normalize_pixel_coordinates(pix[:, :, 0], Hs, Ws).to(feat.dtype)
-            warped = F.grid_sample(
-                feat, norm, mode="bilinear", padding_mode="zeros", align_corners=True
-            ).float()  # (B, C, K, p)
+            warped, valid = sample_along_rays(
+                feat, rays[:, None, p0:p1], b, depth[:, :, None, p0:p1]
+            )
+            warped = warped[:, :, :, 0].float()  # (B, C, K, p)
             score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
-            per_view[:, i, :, p0:p1] = score.masked_fill_(~valid, float("inf"))
+            per_view[:, i, :, p0:p1] = score.masked_fill_(~valid[:, :, 0], float("inf"))
     kept = min(best_views, len(views))
     return per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
 

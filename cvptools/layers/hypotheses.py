@@ -102,15 +102,16 @@ class ResidualHypotheses(nn.Module):
         return residual_hypotheses(depth, rng.span, self.num_hypotheses), rng
 
 
-def upsample_depth(depth: torch.Tensor, factor: int = 2) -> torch.Tensor:
+def upsample_depth(depth: torch.Tensor, factor: int = 2, clamp: bool = True) -> torch.Tensor:
     """Bicubic upsampling of a depth map (``align_corners=False``, the half-pixel rule).
 
-    Bicubic can overshoot at discontinuities; results are clamped to the input's per-image
-    ``[min, max]`` so no depth leaves the range the coarser level produced.
+    Bicubic can overshoot at discontinuities; by default results are clamped to the input's
+    per-image ``[min, max]`` so no depth leaves the range the coarser level produced.
 
     Args:
         depth: ``(B, H, W)``.
         factor: integer scale (2 between pyramid levels).
+        clamp: clamp the overshoot (``False``: the released implementation's plain bicubic).
 
     Returns:
         ``(B, factor H, factor W)``.
@@ -119,6 +120,8 @@ def upsample_depth(depth: torch.Tensor, factor: int = 2) -> torch.Tensor:
     up = F.interpolate(
         depth.unsqueeze(1), scale_factor=factor, mode="bicubic", align_corners=False
     ).squeeze(1)
+    if not clamp:
+        return up
     lo = depth.flatten(1).amin(1)[:, None, None]
     hi = depth.flatten(1).amax(1)[:, None, None]
     return torch.maximum(torch.minimum(up, hi), lo)

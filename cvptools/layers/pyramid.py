@@ -9,7 +9,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from cvptools._validation import check_shape
-from cvptools.layers import _fastconv as fc
 
 __all__ = [
     "DEFAULT_FEATURE_CHANNELS",
@@ -20,7 +19,7 @@ __all__ = [
     "FeaturePyramid",
 ]
 
-#: Output channels of the 9 convolutions of the released feature network (DESIGN.md sec. 2).
+#: Output channels of the 9 convolutions of the released feature network (docs/design.md sec. 2).
 DEFAULT_FEATURE_CHANNELS: tuple[int, ...] = (64, 64, 64, 32, 32, 32, 16, 16, 16)
 
 
@@ -88,22 +87,10 @@ class FeatureNet(nn.Module):
     Shape:
         ``(N, in_channels, H, W)`` -> ``(N, channels[-1], H, W)``.
 
-    Inference (eval mode with autograd off, ``fast_inference`` True) computes the same
-    features up to float rounding with less time and memory: each conv fused with its
-    LeakyReLU (oneDNN on CPU) in ``channels_last`` layout, at most ``tile_pixels`` pixels per
-    call (images one after another, large images in spatial tiles with a halo of one pixel
-    per conv, which reproduces the untiled result exactly). Training runs the plain layers.
-
-    Attributes:
-        fast_inference: use the inference path when possible (class default True).
-        channels_last: run the inference path in ``channels_last`` layout (True).
-        tile_pixels: most pixels per conv call in the inference path (tile window including
-            its halo); ``None`` runs the whole batch at once.
+    The forward is the plain ``nn.Module`` computation (training, autograd, any device); fast
+    CPU inference (fused oneDNN conv + LeakyReLU in ``channels_last``, spatial tiles) is
+    :meth:`cvptools.engine.Engine.features`.
     """
-
-    fast_inference: bool = True
-    channels_last: bool = True
-    tile_pixels: int | None = 2**16
 
     def __init__(
         self,
@@ -122,71 +109,10 @@ class FeatureNet(nn.Module):
         self.layers = nn.Sequential(*layers)
         self.out_channels = int(channels[-1])
 
-    def forward(
-        self, images: torch.Tensor, memory_format: torch.memory_format = torch.contiguous_format
-    ) -> torch.Tensor:
-        """Features of ``(N, C, H, W)`` images: ``(N, F, H, W)``.
-
-        ``memory_format`` is the layout of the result (``torch.channels_last`` saves the
-        inference path, which computes in that layout, a transposing copy when the caller
-        reads pixels' channels together, as the warping does).
-        """
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """Features of ``(N, in_channels, H, W)`` images: ``(N, F, H, W)``."""
         check_shape(images, "images", ("N", "C", "H", "W"))
-        if self._can_run_fast():
-            return self._forward_fast(images, memory_format)
-        return self.layers(images).contiguous(memory_format=memory_format)
-
-    # ------------------------------------------------------------------ inference path
-    def _can_run_fast(self) -> bool:
-        if not self.fast_inference or self.training or torch.is_grad_enabled():
-            return False
-        mods = list(self.layers)
-        if len(mods) % 2:
-            return False
-        for conv, act in zip(mods[::2], mods[1::2]):
-            if not (
-                isinstance(conv, nn.Conv2d) and isinstance(act, nn.LeakyReLU)
-                and conv.kernel_size == (3, 3) and conv.padding == (1, 1)
-                and conv.stride == (1, 1) and conv.dilation == (1, 1) and conv.groups == 1
-                and conv.padding_mode == "zeros"
-            ):
-                return False
-        return True
-
-    def _forward_fast(self, images: torch.Tensor, out_format: torch.memory_format) -> torch.Tensor:
-        N, _, H, W = images.shape
-        dtype = fc.autocast_dtype(images)
-        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
-        mods = list(self.layers)
-        params = [
-            (c.weight.to(dtype).contiguous(memory_format=fmt),
-             None if c.bias is None else c.bias.to(dtype), a.negative_slope)
-            for c, a in zip(mods[::2], mods[1::2])
-        ]
-
-        def run(x: torch.Tensor) -> torch.Tensor:
-            x = x.to(dtype).contiguous(memory_format=fmt)
-            for w, b, slope in params:
-                x = fc.conv(x, w, b, act="leaky_relu", slope=slope)
-            return x
-
-        budget = self.tile_pixels
-        if budget is None or N * H * W <= budget:
-            return run(images).contiguous(memory_format=out_format)
-        out = fc.empty_mapped((N, self.out_channels, H, W), dtype, images.device, out_format)
-        tile = fc.plan_tiles(H, W, 1, budget, len(params))
-        if tile is None:  # whole images, as many per call as fit
-            step = max(1, budget // (H * W))
-            for n in range(0, N, step):
-                out[n:n + step] = run(images[n:n + step])
-            return out
-        for n in range(N):
-            for y0, y1, ys, ye in fc.windows(H, tile[0], len(params)):
-                for x0, x1, xs, xe in fc.windows(W, tile[1], len(params)):
-                    f = run(images[n:n + 1, :, y0:y1, x0:x1])
-                    out[n:n + 1, :, ys:ye, xs:xe] = f[..., ys - y0:ye - y0, xs - x0:xe - x0]
-                    del f
-        return out
+        return self.layers(images)
 
 
 class FeaturePyramid(nn.Module):

@@ -1,16 +1,17 @@
-"""The complete CVP-MVSNet network (paper-faithful by default)."""
+"""The complete CVP-MVSNet network: one pyramid loop for paper and released numerics."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
+from cvptools._atomic import atomic_path
 from cvptools._validation import (
     check_batch,
     check_positive,
@@ -18,143 +19,40 @@ from cvptools._validation import (
     check_shape,
     check_tensor,
 )
+from cvptools.engine import Engine, resolve_engine
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.epipolar import SearchRange
-from cvptools.geometry.sampling import plan_pyramid
 from cvptools.layers.candidates import select_depth_candidates
 from cvptools.layers.cost_volume import variance_cost_volume
-from cvptools.layers.hypotheses import ResidualHypotheses, plane_hypotheses, upsample_depth
-from cvptools.layers.pyramid import DEFAULT_FEATURE_CHANNELS, FeatureNet, image_pyramid
+from cvptools.layers.hypotheses import ResidualHypotheses, upsample_depth
+from cvptools.layers.pyramid import FeatureNet, image_pyramid
 from cvptools.layers.regression import soft_argmax_depth
-from cvptools.layers.regularization import CostRegularization3D, per_sample_batch_stats
+from cvptools.layers.regularization import CostRegularization3D
+from cvptools.models.checkpoint import (
+    read_checkpoint,
+    read_released_checkpoint,
+    rename_released_state,
+)
+from cvptools.models.config import BF16_FLOAT32_LEVELS, CVPConfig, legacy_config
+from cvptools.models.legacy import (
+    PAPER,
+    LegacyOptions,
+    coarse_planes,
+    level_cameras,
+    scalar_depth_interval,
+    scalar_residual_hypotheses,
+    truncated_window_confidence,
+)
 
-if TYPE_CHECKING:
-    from cvptools.models.legacy import LegacyOptions
+__all__ = ["CVPOutput", "CVPMVSNet", "BUNDLED_WEIGHTS"]
 
-__all__ = [
-    "CVPConfig", "CVPOutput", "CVPMVSNet", "PRECISIONS", "NORM_STATS", "BF16_FLOAT32_LEVELS",
-    "BUNDLED_WEIGHTS", "UPSAMPLINGS",
-]
+#: The weights :meth:`CVPMVSNet.pretrained` loads (trained on synthetic scenes).
+BUNDLED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
 
-#: Accepted values of :attr:`CVPConfig.precision`.
-PRECISIONS = ("fp32", "bf16")
+
 def _work_dtype(t: torch.Tensor) -> torch.dtype:
     """float64 for float64 inputs (exactness checks), float32 otherwise (incl. bf16)."""
     return torch.float64 if t.dtype == torch.float64 else torch.float32
-
-
-#: Coarsest pyramid levels kept in float32 when ``precision="bf16"`` (see CVPConfig).
-BF16_FLOAT32_LEVELS = 2
-#: The weights :meth:`CVPMVSNet.pretrained` loads (trained on synthetic scenes).
-BUNDLED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
-#: Accepted values of :attr:`CVPConfig.upsampling`.
-UPSAMPLINGS = ("bicubic", "select")
-#: Accepted values of :attr:`CVPConfig.norm_stats`.
-NORM_STATS = ("running", "volume")
-
-
-@dataclass
-class CVPConfig:
-    """Configuration of :class:`CVPMVSNet`.
-
-    Attributes:
-        levels: pyramid levels ``L + 1`` including the input, or ``"auto"`` to choose per
-            input with :func:`cvptools.geometry.plan_pyramid` (coarsest near 80x64).
-        coarse_planes: fronto-parallel planes ``M`` at the coarsest level (48 for training,
-            96 for evaluation as in the paper); even.
-        residual_hypotheses: per-pixel hypotheses at finer levels (8); even.
-        pixel_radius: residual search radius along the epipolar line, source px (2).
-        range_reduction: how source views combine into the search range (``"mean"``,
-            ``"min"``, ``"max"``).
-        feature_channels: output channels of the 9 feature convs (last = feature dim ``F``).
-        confidence_window: hypotheses summed for the confidence (4).
-        precision: ``"fp32"`` or ``"bf16"`` (autocast of the convolutions; warping, variance,
-            soft-argmax and geometry stay in float32). In bf16 the coarsest
-            :data:`BF16_FLOAT32_LEVELS` levels (at most ``levels - 1``) still run in float32:
-            the coarse plane sweep decides which match a pixel refines, and bf16 rounding of
-            its features flips ambiguous matches (at 640x480 / 4 levels the median depth
-            change vs fp32 drops from 0.64 to 0.07 of the finest hypothesis spacing), for
-            ~8% of the convolution work.
-        norm_stats: statistics the regulariser's BatchNorm uses in eval mode: ``"running"``
-            (the stored running averages, standard and as released) or ``"volume"`` (each
-            cost volume's own statistics, per sample, running averages left untouched). The
-            one regulariser serves plane-sweep and residual levels, whose cost volumes have
-            different statistics, so a single running average fits neither well until
-            training has converged; ``"volume"`` normalises every level as in training.
-        upsampling: how a finer level gets its starting depth: ``"bicubic"`` (the paper) or
-            ``"select"``: bicubic, then at coarse depth discontinuities the best-matching of
-            the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
-            scored on the 2 best-matching source views), against the foreground fattening at
-            object boundaries that no residual search can undo. ``"select"`` keeps a level's
-            features of all views at once (memory grows with V by ``V F H W`` floats) and
-            costs ~1 s per 640x480 view on 2 cores, propagation passes included; on 10
-            held-out synthetic scenes at 640x480 it cuts the mean depth error of the bundled
-            weights from 2.94 to 1.84 mm (see ``cvptools/weights/README.md``).
-        propagation_passes: with ``"select"``, passes of the same selection run at each
-            refined level on that level's own depth estimate (factor 1, radius 2), each moving
-            a blurred boundary up to 2 px towards the better match (3). The level's output
-            depth is the propagated one; its confidence is that of the soft-argmax. 0: none.
-        legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
-            reproducing the released implementation's numerics (``True`` = all switches,
-            a dict as written by :meth:`to_dict` is accepted).
-    """
-
-    levels: int | str = "auto"
-    coarse_planes: int = 96
-    residual_hypotheses: int = 8
-    pixel_radius: float = 2.0
-    range_reduction: str = "mean"
-    feature_channels: tuple[int, ...] = DEFAULT_FEATURE_CHANNELS
-    confidence_window: int = 4
-    precision: str = "fp32"
-    norm_stats: str = "running"
-    upsampling: str = "bicubic"
-    propagation_passes: int = 3
-    legacy: LegacyOptions | None = None
-
-    def __post_init__(self) -> None:
-        if self.legacy is not None:  # lazy: legacy.py builds on this module's layers
-            from cvptools.models.legacy import LegacyOptions
-
-            self.legacy = LegacyOptions.coerce(self.legacy)
-        if self.levels != "auto" and (not isinstance(self.levels, int) or self.levels < 1):
-            raise ValueError(f"levels must be 'auto' or an int >= 1, got {self.levels!r}")
-        for name in ("coarse_planes", "residual_hypotheses"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 2 or v % 2:
-                raise ValueError(f"{name} must be an even int >= 2, got {v!r}")
-        if not self.pixel_radius > 0:
-            raise ValueError(f"pixel_radius must be > 0, got {self.pixel_radius}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.upsampling not in UPSAMPLINGS:
-            raise ValueError(f"upsampling must be one of {UPSAMPLINGS}, got {self.upsampling!r}")
-        if type(self.propagation_passes) is not int or self.propagation_passes < 0:
-            raise ValueError(
-                f"propagation_passes must be an int >= 0, got {self.propagation_passes!r}"
-            )
-        if self.norm_stats not in NORM_STATS:
-            raise ValueError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
-        self.feature_channels = tuple(int(c) for c in self.feature_channels)
-
-    def to_dict(self) -> dict:
-        """Plain-dict form (JSON-serialisable)."""
-        d = dataclasses.asdict(self)
-        d["feature_channels"] = list(self.feature_channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> CVPConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown CVPConfig keys: {unknown}")
-        return cls(**d)
-
-    def resolve_levels(self, height: int, width: int) -> int:
-        """The level count for an input of ``height x width``."""
-        return plan_pyramid(height, width) if self.levels == "auto" else int(self.levels)
 
 
 @dataclass
@@ -193,14 +91,17 @@ class CVPMVSNet(nn.Module):
     """CVP-MVSNet: depth by a coarse plane sweep refined by per-pixel residual search.
 
     Args:
-        config: a :class:`CVPConfig` (defaults: levels auto, 96 / 8 hypotheses).
+        config: a :class:`~cvptools.models.CVPConfig` (defaults: levels auto, 96 / 8
+            hypotheses, paper numerics, ``engine="auto"``).
         feature_net: optional replacement feature extractor ``(N, 3, H, W) -> (N, F, H, W)``.
         regularizer: optional replacement 3D CNN ``(B, F, M, H, W) -> (B, M, H, W)``.
 
-    In inference (autograd off) each view's features are computed when the cost volume needs
-    them and the layers take their faster tiled paths (see :class:`~cvptools.layers.FeatureNet`
-    and :class:`~cvptools.layers.CostRegularization3D`): same results up to float rounding,
-    with peak memory independent of the number of views.
+    One forward serves the paper's numerics and the released implementation's
+    (``config.legacy``, a :class:`~cvptools.models.LegacyOptions` consulted for the level
+    intrinsics, the hypotheses, the variance and the confidence). The convolution stacks run
+    on the engine ``config.engine`` names (:mod:`cvptools.engine`). In inference (autograd
+    off) each view's features are computed when the cost volume needs them, so peak memory
+    does not grow with the number of views.
 
     Input sizes: ``H`` and ``W`` must be divisible by ``2^levels`` (every level halves, and
     the 3D CNN's stride-2 stage needs an even coarsest size). Other sizes are refused with a
@@ -228,9 +129,13 @@ class CVPMVSNet(nn.Module):
         self.regularizer = (
             regularizer if regularizer is not None else CostRegularization3D(channels)
         )
-        self.residual = ResidualHypotheses(
-            cfg.residual_hypotheses, cfg.pixel_radius, cfg.range_reduction
-        )
+        radius = self.numerics.residual_radius(cfg.pixel_radius, cfg.residual_hypotheses)
+        self.residual = ResidualHypotheses(cfg.residual_hypotheses, radius, cfg.range_reduction)
+
+    @property
+    def numerics(self) -> LegacyOptions:
+        """The config's legacy options, or all switches off (the paper) when it has none."""
+        return self.config.legacy or PAPER
 
     # ------------------------------------------------------------------ helpers
     def _autocast(self, device: torch.device, low_precision: bool = True):
@@ -238,34 +143,42 @@ class CVPMVSNet(nn.Module):
             return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _features(self, images: torch.Tensor, low_precision: bool = True) -> torch.Tensor:
-        """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``."""
+    def _features(self, engine: Engine, images: torch.Tensor, low_precision: bool) -> torch.Tensor:
+        """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``,
+        channels-last per view (the layout the warping reads fastest)."""
         B, V = images.shape[:2]
         with self._autocast(images.device, low_precision):
-            if isinstance(self.feature_net, FeatureNet) and not torch.is_grad_enabled():
-                # The warping samples channels_last features: no transposing copy back and forth.
-                f = self.feature_net(images.flatten(0, 1), memory_format=torch.channels_last)
-            else:
-                f = self.feature_net(images.flatten(0, 1))
+            f = engine.features(
+                self.feature_net, images.flatten(0, 1), memory_format=torch.channels_last
+            )
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
-    def _regularize(self, cost: torch.Tensor, low_precision: bool = True) -> torch.Tensor:
-        if self.config.norm_stats == "volume" and not self.training:
-            return self._regularize_volume_stats(cost, low_precision)
+    def _regularize(
+        self, engine: Engine, cost: torch.Tensor, low_precision: bool = True
+    ) -> torch.Tensor:
+        """Logits ``(B, M, H, W)`` of a cost volume; with ``norm_stats="volume"`` in eval mode
+        every BatchNorm uses each sample's own statistics."""
+        volume_stats = self.config.norm_stats == "volume" and not self.training
         with self._autocast(cost.device, low_precision):
-            logits = self.regularizer(cost)
+            logits = engine.regularize(self.regularizer, cost, volume_stats=volume_stats)
         return logits.to(_work_dtype(cost))
 
-    def _regularize_volume_stats(
-        self, cost: torch.Tensor, low_precision: bool = True
-    ) -> torch.Tensor:
-        """Eval-mode regularisation with each sample's own BatchNorm statistics."""
-        with self._autocast(cost.device, low_precision):
-            if isinstance(self.regularizer, CostRegularization3D):  # its fast inference path
-                logits = self.regularizer.forward_volume_stats(cost)
-            else:
-                logits = per_sample_batch_stats(self.regularizer, cost)
-        return logits.to(_work_dtype(cost))
+    def _residual_hypotheses(
+        self, up: torch.Tensor, ref: Camera, srcs: Camera
+    ) -> tuple[torch.Tensor, SearchRange]:
+        """Residual hypotheses ``(B, M, H, W)`` around the upsampled depth and their range:
+        per pixel (the paper) or one spacing per image (the released code)."""
+        opts, cfg = self.numerics, self.config
+        if not opts.uses_scalar_interval:
+            return self.residual(up, ref, srcs)
+        if opts.fixed_interval is not None:
+            delta = torch.full(
+                (up.shape[0],), opts.fixed_interval, dtype=torch.float64, device=up.device
+            )
+        else:
+            step = 1.0 if opts.unit_pixel_step else 2.0 * cfg.pixel_radius / cfg.residual_hypotheses
+            delta = scalar_depth_interval(up, ref, srcs.view(0), step)
+        return scalar_residual_hypotheses(up, delta, cfg.residual_hypotheses)
 
     @staticmethod
     def validate_inputs(
@@ -325,71 +238,70 @@ class CVPMVSNet(nn.Module):
             depth_max: ``(B,)`` far bound.
 
         Returns:
-            :class:`CVPOutput`.
+            :class:`CVPOutput`; with scalar residual spacings (released numerics)
+            ``search_ranges[l]`` is ``D_up ± M/2 Δ``, so its ``span / M`` is the spacing.
         """
-        if self.config.legacy is not None:
-            from cvptools.models.legacy import legacy_forward
-
-            return legacy_forward(self, images, intrinsics, extrinsics, depth_min, depth_max)
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
         levels = self.check_size(H, W)
-        cfg = self.config
+        cfg, opts = self.config, self.numerics
+        engine = resolve_engine(cfg.engine, images.device)
         geo_dtype = torch.float32 if intrinsics.dtype != torch.float64 else torch.float64
         cams = Camera(intrinsics.to(geo_dtype), extrinsics.to(geo_dtype), H, W)
         pyramid = image_pyramid(images.to(_work_dtype(images)), levels)
-        out = CVPOutput(depth=None, confidence=None)  # type: ignore[arg-type]
+        grad = torch.is_grad_enabled()
+        fp32_levels = min(BF16_FLOAT32_LEVELS, levels - 1)  # only matters for bf16
         per_level: dict[int, tuple] = {}
         depth = None
-        fp32_levels = min(BF16_FLOAT32_LEVELS, levels - 1)  # only matters for bf16
         for level in range(levels - 1, -1, -1):
             lp = level < levels - fp32_levels
-            cams_l = cams.scale(0.5**level) if level else cams
-            ref_l = cams_l.view(0)
-            srcs_l = cams_l[:, 1:]
-            # Inference computes each view's features when the cost volume needs them.
-            feats = self._features(pyramid[level], lp) if torch.is_grad_enabled() else None
+            cams_l = level_cameras(cams, level, opts.intrinsics_scaling)
+            ref_l, srcs_l = cams_l.view(0), cams_l[:, 1:]
+            x = pyramid[level]
+            select = cfg.upsampling == "select" and depth is not None
+            # All views at once where autograd or the selection needs them; otherwise each
+            # view's features are computed when the cost volume reads them.
+            feats = self._features(engine, x, lp) if grad or select else None
             if depth is None:
-                hyp = plane_hypotheses(
-                    depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes
+                hyp = coarse_planes(
+                    depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes,
+                    opts.plane_set,
                 )
                 rng, up = None, None
             else:
-                up = upsample_depth(depth)
-                hyp, rng = self.residual(up, ref_l, srcs_l)
-                if cfg.upsampling == "select":
-                    if feats is None:  # all views at once: scored here, warped below
-                        feats = self._features(pyramid[level], lp)
+                up = upsample_depth(depth, clamp=not opts.unclamped_upsampling)
+                hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
+                if select:
                     chosen = select_depth_candidates(
                         up, depth, feats[:, 0], feats[:, 1:], ref_l, srcs_l, rng.span
                     )
                     if chosen is not up:
                         up = chosen
-                        hyp, rng = self.residual(up, ref_l, srcs_l)
-            passes = cfg.propagation_passes if rng is not None and cfg.upsampling == "select" else 0
-            if passes:
-                ref_f, src_f = feats[:, 0], feats[:, 1:]  # kept for the passes below
+                        hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
             if feats is not None:
-                cost = variance_cost_volume(feats[:, 0], feats[:, 1:], ref_l, srcs_l, hyp)
-            else:  # one view at a time: peak memory does not grow with V
-                x = pyramid[level]
-                cost = variance_cost_volume(
-                    self._features(x[:, :1], lp)[:, 0],
-                    (self._features(x[:, i:i + 1], lp)[:, 0] for i in range(1, V)),
-                    ref_l, srcs_l, hyp,
-                )
-                del x
-            del feats
-            logits = self._regularize(cost, lp)
+                ref_f, src_f = feats[:, 0], feats[:, 1:]
+            else:
+                ref_f = self._features(engine, x[:, :1], lp)[:, 0]
+                src_f = self._view_features(engine, x, lp)
+            cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp, opts.variance_options())
+            passes = cfg.propagation_passes if select else 0
+            if not passes:
+                del feats, ref_f, src_f
+            del x
+            logits = self._regularize(engine, cost, lp)
             del cost
-            depth, conf, _ = soft_argmax_depth(logits, hyp, cfg.confidence_window)
+            depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
+            if opts.confidence_window:
+                conf = truncated_window_confidence(prob, cfg.confidence_window)
+            del prob
+            for _ in range(passes):  # the same selection on this level's own estimate
+                depth = select_depth_candidates(
+                    depth, depth, ref_f, src_f, ref_l, srcs_l, rng.span
+                )
             if passes:
-                for _ in range(passes):
-                    depth = select_depth_candidates(
-                        depth, depth, ref_f, src_f, ref_l, srcs_l, rng.span
-                    )
-                del ref_f, src_f
+                del feats, ref_f, src_f
             per_level[level] = (depth, conf, hyp, rng, up, logits)
+        out = CVPOutput(depth=per_level[0][0], confidence=per_level[0][1])
         for level in range(levels):
             d, c, h, r, u, lg = per_level[level]
             out.depths.append(d)
@@ -398,17 +310,40 @@ class CVPMVSNet(nn.Module):
             out.search_ranges.append(r)
             out.upsampled.append(u)
             out.logits.append(lg)
-        out.depth, out.confidence = out.depths[0], out.confidences[0]
         return out
+
+    def _view_features(
+        self, engine: Engine, images: torch.Tensor, low_precision: bool
+    ) -> Iterable[torch.Tensor]:
+        """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)``, made when
+        read (only one view's features exist at a time)."""
+        for i in range(1, images.shape[1]):
+            yield self._features(engine, images[:, i:i + 1], low_precision)[:, 0]
 
     # ------------------------------------------------------------------ weights
     def save(self, path: str | Path, **extra) -> None:
         """Save config and weights atomically as ``{"config", "state_dict", **extra}``."""
-        from cvptools._atomic import atomic_path
-
         payload = {"config": self.config.to_dict(), "state_dict": self.state_dict(), **extra}
         with atomic_path(path) as tmp:
             torch.save(payload, tmp)
+
+    def _load_weights(self, state_dict: dict, path: str | Path) -> None:
+        """``load_state_dict(strict=True)`` with a ``ValueError`` naming the file and the first
+        missing, unexpected or misshapen key."""
+        try:
+            self.load_state_dict(state_dict, strict=True)
+        except RuntimeError:
+            theirs, ours = set(state_dict), set(self.state_dict())
+            missing, unexpected = sorted(ours - theirs), sorted(theirs - ours)
+            detail = (
+                f"{len(missing)} missing (first {missing[0]!r})" if missing
+                else f"{len(unexpected)} unexpected (first {unexpected[0]!r})" if unexpected
+                else "shape of " + next(
+                    (repr(k) for k, v in self.state_dict().items()
+                     if tuple(state_dict[k].shape) != tuple(v.shape)), "a tensor"
+                ) + " differs"
+            )
+            raise ValueError(f"{path}: weights do not match the network: {detail}") from None
 
     @classmethod
     def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> CVPMVSNet:
@@ -418,45 +353,55 @@ class CVPMVSNet(nn.Module):
             FileNotFoundError: missing file.
             ValueError: unreadable or incompatible checkpoint (the message names the file).
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
-        try:
-            payload = torch.load(path, map_location=map_location, weights_only=True)
-        except Exception as exc:  # torch raises many types for corrupt files
-            kind = exc.__class__.__name__
-            raise ValueError(f"{path}: not a readable checkpoint ({kind})") from None
+        payload = read_checkpoint(path, map_location)
         if not isinstance(payload, dict) or "state_dict" not in payload:
             raise ValueError(f"{path}: not a cvptools checkpoint (no 'state_dict')")
-        config = CVPConfig.from_dict(payload.get("config", {}))
-        net = cls(config)
-        try:
-            net.load_state_dict(payload["state_dict"], strict=True)
-        except RuntimeError:
-            theirs, ours = set(payload["state_dict"]), set(net.state_dict())
-            missing, unexpected = sorted(ours - theirs), sorted(theirs - ours)
-            detail = (
-                f"{len(missing)} missing (first {missing[0]!r})" if missing
-                else f"{len(unexpected)} unexpected (first {unexpected[0]!r})" if unexpected
-                else "shape of " + next(
-                    (repr(k) for k, v in net.state_dict().items()
-                     if tuple(payload["state_dict"][k].shape) != tuple(v.shape)), "a tensor"
-                ) + " differs"
-            )
-            raise ValueError(f"{path}: weights do not match the network: {detail}") from None
+        net = cls(CVPConfig.from_dict(payload.get("config", {})))
+        net._load_weights(payload["state_dict"], path)
         return net
 
     @classmethod
-    def from_released_checkpoint(cls, path: str | Path, **config_overrides) -> CVPMVSNet:
-        """A checkpoint of the released implementation, in legacy mode and eval mode.
+    def from_released_checkpoint(
+        cls, path: str | Path, map_location: str | torch.device = "cpu", **config_overrides
+    ) -> CVPMVSNet:
+        """A checkpoint of the released implementation, in eval mode.
 
-        See :func:`cvptools.models.released.from_released_checkpoint` (the key table, the
-        errors); ``config_overrides`` are :class:`CVPConfig` fields (``legacy=False`` for
-        paper numerics).
+        The config defaults to the released inference settings
+        (:func:`~cvptools.models.config.legacy_config`: 48 coarse planes, 8 residual
+        hypotheses, every :class:`~cvptools.models.LegacyOptions` switch on, levels
+        ``"auto"``); ``config_overrides`` replace :class:`CVPConfig` fields, e.g.
+        ``levels=5``, ``legacy=False`` (paper numerics),
+        ``legacy=LegacyOptions.all(fixed_interval=6.8085)``. The key table is
+        :data:`cvptools.models.checkpoint.RELEASED_KEY_MAP`.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: unreadable, not the released layout, or an unknown, missing or
+                misshapen key (the message names the file and the released key).
         """
-        from cvptools.models.released import from_released_checkpoint
+        state, _ = read_released_checkpoint(path, map_location)
+        net = cls(legacy_config(**config_overrides))
+        try:
+            mapped = rename_released_state(state, net.state_dict())
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+        net.load_state_dict(mapped, strict=True)
+        return net.eval()
 
-        return from_released_checkpoint(path, **config_overrides)
+    def with_config(self, **overrides) -> CVPMVSNet:
+        """A new network of the same class with :class:`CVPConfig` fields replaced and the
+        same weights (copied), in the same train / eval mode; ``self`` is left unchanged.
+
+        Raises:
+            ValueError: an unknown field or an invalid value (see :class:`CVPConfig`).
+        """
+        names = {f.name for f in dataclasses.fields(CVPConfig)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"unknown CVPConfig fields: {unknown}")
+        net = type(self)(dataclasses.replace(self.config, **overrides))
+        net.load_state_dict(self.state_dict(), strict=True)
+        return net.train(self.training)
 
     @classmethod
     def pretrained(cls, **overrides) -> CVPMVSNet:
@@ -466,9 +411,4 @@ class CVPMVSNet(nn.Module):
         ``levels="auto"``, ``precision="bf16"``). Returns the network in eval mode.
         """
         net = cls.load(BUNDLED_WEIGHTS)
-        if overrides:
-            cfg = dataclasses.replace(net.config, **overrides)
-            tuned = cls(cfg)
-            tuned.load_state_dict(net.state_dict())
-            net = tuned
-        return net.eval()
+        return (net.with_config(**overrides) if overrides else net).eval()

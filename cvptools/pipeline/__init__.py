@@ -7,14 +7,19 @@ Modules:
     reconstruct: infer + fuse + evaluate in one call.
     demo: the embedded default (a held-out synthetic scene, bundled weights).
 
+Each step takes a frozen settings dataclass (:class:`InferSettings`, :class:`FuseSettings`,
+:class:`CloudMetricSettings`, :class:`ReconstructSettings`) validated when it is built, so one
+value serves every scene of a dataset.
+
 Example:
-    >>> from cvptools.pipeline import load_model, infer_scenes, fuse_depth_maps
+    >>> from cvptools.pipeline import InferSettings, fuse_depth_maps, infer_scenes, load_model
     >>> net = load_model()                      # bundled weights
-    >>> infer_scenes("dtu/scan1", "out", net)
+    >>> infer_scenes("dtu/scan1", "out", net, InferSettings(num_views=5))
     >>> fuse_depth_maps("out/scan1", "out/scan1.ply")
 """
 
 from cvptools.pipeline.evaluate import (
+    CloudMetricSettings,
     depth_metrics,
     evaluate_depth_dir,
     evaluate_dtu,
@@ -22,19 +27,35 @@ from cvptools.pipeline.evaluate import (
     point_cloud_metrics,
     reduce_min_spacing,
 )
-from cvptools.pipeline.fuse import PRESETS, FusionParams, fuse_depth_maps, fusion_params
+from cvptools.pipeline.fuse import (
+    PRESETS,
+    FuseSettings,
+    FusionParams,
+    fuse_depth_maps,
+    fusion_params,
+)
 from cvptools.pipeline.infer import (
+    InferSettings,
     discover_scenes,
     infer_scene,
     infer_scenes,
     load_model,
     plan_input,
 )
-from cvptools.pipeline.reconstruct import reconstruct, reconstruct_scene
+from cvptools.pipeline.reconstruct import (
+    ReconstructSettings,
+    reconstruct,
+    reconstruct_scene,
+    reconstruct_scenes,
+)
 
 __all__ = [
     "PRESETS",
+    "CloudMetricSettings",
+    "FuseSettings",
     "FusionParams",
+    "InferSettings",
+    "ReconstructSettings",
     "depth_metrics",
     "discover_scenes",
     "evaluate_depth_dir",
@@ -49,5 +70,6 @@ __all__ = [
     "point_cloud_metrics",
     "reconstruct",
     "reconstruct_scene",
+    "reconstruct_scenes",
     "reduce_min_spacing",
 ]

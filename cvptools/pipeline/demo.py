@@ -19,6 +19,8 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,15 +28,81 @@ import torch
 
 from cvptools.pipeline.evaluate import format_table, write_json
 from cvptools.pipeline.fuse import fusion_params
-from cvptools.pipeline.infer import bundled_weights_path, load_model, resolve_device
-from cvptools.pipeline.reconstruct import reconstruct_scene
+from cvptools.pipeline.infer import (
+    InferSettings,
+    bundled_weights_path,
+    load_model,
+    resolve_device,
+)
+from cvptools.pipeline.reconstruct import ReconstructSettings, reconstruct_scene
 
-__all__ = ["DEMO_SIZE", "DEMO_VIEWS", "run_demo", "render_cloud", "demo_table"]
+__all__ = ["DEMO_SIZE", "DEMO_VIEWS", "DemoSettings", "run_demo", "render_cloud", "demo_table"]
 
 #: Default demo image size ``(width, height)`` in px.
 DEMO_SIZE = (320, 256)
 #: Default number of demo views.
 DEMO_VIEWS = 12
+
+
+def _positive_int(value: object, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """The demo scene and how :func:`run_demo` reconstructs it.
+
+    Attributes:
+        size: ``(width, height)`` of the scene's images (px, each >= 1).
+        num_views: cameras in the scene (an int >= 2).
+        views_per_ref: views per depth map, reference included (an int >= 2).
+        planes: coarse depth planes (an even int >= 2).
+        device: ``"auto"``, ``"cpu"``, ``"cuda"`` or ``"cuda:N"``
+            (:func:`~cvptools.pipeline.infer.resolve_device`).
+        threshold: f-score threshold (mm; > 0). The default is 2 mm: at 320x256 a pixel
+            covers ~1 mm of surface, so DTU's 0.5 mm (tuned for 1600x1200) would say little.
+        overwrite: regenerate the scene and recompute every view.
+        progress: progress bars.
+
+    Raises:
+        ValueError: naming the field, for a value out of range or of the wrong type.
+    """
+
+    size: tuple[int, int] = DEMO_SIZE
+    num_views: int = DEMO_VIEWS
+    views_per_ref: int = 5
+    planes: int = 96
+    device: str = "auto"
+    threshold: float = 2.0
+    overwrite: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        try:
+            w, h = self.size
+            size = (_positive_int(w, "size", 1), _positive_int(h, "size", 1))
+        except (TypeError, ValueError):
+            raise ValueError(f"size must be (width, height) in px, each >= 1, "
+                             f"got {self.size!r}") from None
+        object.__setattr__(self, "size", size)
+        for name in ("num_views", "views_per_ref"):
+            object.__setattr__(self, name, _positive_int(getattr(self, name), name, 2))
+        planes = _positive_int(self.planes, "planes", 2)
+        if planes % 2:
+            raise ValueError(f"planes must be an even int >= 2, got {planes}")
+        object.__setattr__(self, "planes", planes)
+        if not isinstance(self.device, str):
+            raise ValueError(f"device must be a device name such as 'auto' or 'cpu', "
+                             f"got {self.device!r}")
+        if isinstance(self.threshold, bool) or not (
+                isinstance(self.threshold, (int, float)) and self.threshold > 0):
+            raise ValueError(f"threshold must be a number > 0, got {self.threshold!r}")
+        object.__setattr__(self, "threshold", float(self.threshold))
+        for name in ("overwrite", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
 
 def _scene_matches(root: Path, seed: int, width: int, height: int, views: int) -> bool:
@@ -126,50 +194,41 @@ def demo_table(report) -> str:
 def run_demo(
     out: str | os.PathLike = "cvptools_demo",
     weights: str | os.PathLike | None = None,
-    size: tuple[int, int] = DEMO_SIZE,
-    num_views: int = DEMO_VIEWS,
-    views_per_ref: int = 5,
-    planes: int = 96,
-    device: str = "auto",
-    threshold: float = 2.0,
-    overwrite: bool = False,
-    progress: bool = True,
-    log=print,
+    settings: DemoSettings = DemoSettings(),
+    *,
+    log: Callable[[str], object] = print,
 ) -> dict:
     """Generate, reconstruct and evaluate the demo scene (module docstring).
 
     Args:
         out: output folder.
         weights: checkpoint; None = the bundled weights (a clear error when not installed).
-        size: ``(width, height)`` of the scene's images (px).
-        num_views: cameras in the scene.
-        views_per_ref: views per depth map, reference included.
-        planes: coarse depth planes.
-        device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
-        threshold: f-score threshold (mm). The demo uses 2 mm: at 320x256 a pixel covers
-            ~1 mm of surface, so DTU's 0.5 mm (tuned for 1600x1200) would say little.
-        overwrite: regenerate the scene and recompute every view.
-        progress: progress bars.
+        settings: the scene's size and views, planes, device, threshold, resumption and
+            progress (:class:`DemoSettings`).
         log: where messages go.
 
     Returns:
         The metrics dict also written to ``OUT/metrics.json``.
 
     Raises:
+        TypeError: ``settings`` is not a :class:`DemoSettings`.
         FileNotFoundError: when the bundled weights are not installed and no ``weights``.
     """
     from cvptools.data.synthetic import DEMO_SEED, make_scene, write_scene
 
+    if not isinstance(settings, DemoSettings):
+        raise TypeError(f"settings must be a DemoSettings, got {type(settings).__name__}")
+    num_views, overwrite, progress = settings.num_views, settings.overwrite, settings.progress
     t_start = time.perf_counter()
     if weights is None and not bundled_weights_path().is_file():
         raise FileNotFoundError(
             f"the bundled weights {bundled_weights_path()} are not installed yet; "
-            "pass --weights CHECKPOINT"
+            "pass weights= (a checkpoint file)"
         )
-    dev = resolve_device(device)
-    model = load_model(weights, planes=planes, device=dev)
+    dev = resolve_device(settings.device)
+    model = load_model(weights, planes=settings.planes, device=dev)
     out = Path(out)
-    width, height = int(size[0]), int(size[1])
+    width, height = settings.size
     name = f"demo_{DEMO_SEED}"
     scene_dir = out / "scene" / name
     t0 = time.perf_counter()
@@ -181,10 +240,13 @@ def run_demo(
     t_scene = time.perf_counter() - t0
     log(f"reconstructing with {'the bundled weights' if weights is None else weights} "
         f"on {dev} ...")
+    infer = InferSettings(num_views=settings.views_per_ref, device=dev, overwrite=overwrite,
+                          progress=progress,
+                          weights_name=None if weights is None else str(weights))
     report = reconstruct_scene(
-        scene_dir, out / "recon", model, num_views=views_per_ref, device=dev,
-        overwrite=overwrite, fusion=fusion_params("synthetic"), threshold=threshold,
-        progress=progress, weights_name=None if weights is None else str(weights),
+        scene_dir, out / "recon", model,
+        ReconstructSettings(infer, fusion=fusion_params("synthetic"),
+                            threshold=settings.threshold),
     )
     from cvptools.data.scene import MVSScene
 

@@ -1,4 +1,4 @@
-"""Depth-map and point-cloud metrics (the DTU protocol, DESIGN.md section 6).
+"""Depth-map and point-cloud metrics (the DTU protocol, docs/design.md section 6).
 
 Depth maps: mean absolute error and the share of pixels within 1, 2 and 4 scene units (mm for
 DTU and the synthetic scenes) on the pixels where the ground truth is valid (finite, > 0). The
@@ -53,6 +53,7 @@ __all__ = [
     "DEPTH_THRESHOLDS",
     "DTU_PATTERNS",
     "BoxMask",
+    "CloudMetricSettings",
     "CloudMetrics",
     "ObservationMask",
     "above_plane",
@@ -392,6 +393,43 @@ def above_plane(points, plane) -> np.ndarray:
     return pts @ P[:3] + P[3] > 0
 
 
+@dataclass(frozen=True)
+class CloudMetricSettings:
+    """Settings of the point-cloud metrics (module docstring), shared by
+    :func:`evaluate_point_cloud` and :func:`evaluate_dtu`.
+
+    Attributes:
+        threshold: f-score threshold ``tau`` (scene unit, mm; > 0).
+        spacing: minimum spacing of the reduced reconstruction (scene unit; > 0), or None
+            for no reduction.
+        max_dist: distances ``>= max_dist`` are outliers, dropped from the means (> 0).
+        seed: seed of the reduction's visiting order (an int >= 0).
+
+    Raises:
+        ValueError: naming the field, for a value out of range or of the wrong type.
+    """
+
+    threshold: float = 0.5
+    spacing: float | None = 0.2
+    max_dist: float = 20.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("threshold", "max_dist", "spacing"):
+            v = getattr(self, name)
+            if name == "spacing" and v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v}")
+            object.__setattr__(self, name, float(v))
+        if (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+                or self.seed < 0):
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+
+
 @dataclass
 class CloudMetrics:
     """Point-cloud metrics of one scan (distances in the scene unit; shares in ``[0, 1]``).
@@ -522,16 +560,20 @@ def _read_points(path) -> np.ndarray:
     return read_ply(path)["xyz"]
 
 
+def _check_settings(settings: object) -> CloudMetricSettings:
+    if not isinstance(settings, CloudMetricSettings):
+        raise TypeError(f"settings must be a CloudMetricSettings, got {type(settings).__name__}")
+    return settings
+
+
 def evaluate_point_cloud(
     recon_ply: str | os.PathLike,
     gt_ply: str | os.PathLike,
     obs_mask: str | os.PathLike | None = None,
     plane: str | os.PathLike | None = None,
     bounds=None,
-    threshold: float = 0.5,
-    spacing: float = 0.2,
-    max_dist: float = 20.0,
-    seed: int = 0,
+    settings: CloudMetricSettings = CloudMetricSettings(),
+    *,
     error_ply_prefix: str | os.PathLike | None = None,
     error_vmax: float | None = None,
 ) -> CloudMetrics:
@@ -543,20 +585,25 @@ def evaluate_point_cloud(
         obs_mask: DTU ``ObsMask{scan}_10.mat``.
         plane: DTU ``Plane{scan}.mat``.
         bounds: ``(2, 3)`` evaluation box used as mask when ``obs_mask`` is None.
-        threshold, spacing, max_dist, seed: see :func:`point_cloud_metrics`.
+        settings: threshold, spacing, outlier distance and seed (:class:`CloudMetricSettings`).
         error_ply_prefix: writes ``{prefix}_accuracy.ply`` (reduced reconstruction coloured by
             its distance to the GT) and ``{prefix}_completeness.ply`` (GT coloured by its
             distance to the reconstruction).
-        error_vmax: top of the colour scale (default ``4 * threshold``).
+        error_vmax: top of the colour scale (default ``4 * settings.threshold``).
+
+    Raises:
+        TypeError: ``settings`` is not a :class:`CloudMetricSettings`.
+        FileNotFoundError / ValueError: a missing or unreadable input file.
     """
+    s = _check_settings(settings)
     mask = ObservationMask.from_mat(obs_mask) if obs_mask is not None else (
         BoxMask(np.asarray(bounds, dtype=np.float64)) if bounds is not None else None)
     P = load_plane(plane) if plane is not None else None
     gt = _read_points(gt_ply)
     recon = _read_points(recon_ply)
-    m = point_cloud_metrics(recon, gt, mask, P, threshold, spacing, max_dist, seed)
+    m = point_cloud_metrics(recon, gt, mask, P, s.threshold, s.spacing, s.max_dist, s.seed)
     if error_ply_prefix is not None:
-        vmax = 4 * threshold if error_vmax is None else float(error_vmax)
+        vmax = 4 * s.threshold if error_vmax is None else float(error_vmax)
         prefix = str(error_ply_prefix)
         write_error_ply(prefix + "_accuracy.ply", m.reduced, m.acc_dist, vmax, m.in_mask)
         write_error_ply(prefix + "_completeness.ply", gt, m.comp_dist, vmax, m.above)
@@ -567,11 +614,9 @@ def evaluate_dtu(
     recon_dir: str | os.PathLike,
     dtu_root: str | os.PathLike,
     scans: Sequence[int],
+    settings: CloudMetricSettings = CloudMetricSettings(),
+    *,
     pattern: str | Sequence[str] | None = None,
-    threshold: float = 0.5,
-    spacing: float = 0.2,
-    max_dist: float = 20.0,
-    seed: int = 0,
     error_dir: str | os.PathLike | None = None,
 ) -> dict:
     """DTU evaluation of several scans.
@@ -582,22 +627,24 @@ def evaluate_dtu(
         dtu_root: DTU's evaluation data (``SampleSet/MVS Data``): ``Points/stl/stl{scan:03d}_
             total.ply``, ``ObsMask/ObsMask{scan}_10.mat``, ``ObsMask/Plane{scan}.mat``.
         scans: scan numbers.
+        settings: threshold, spacing, outlier distance and seed (:class:`CloudMetricSettings`).
         pattern: file name of scan ``scan`` in ``recon_dir`` (``str.format`` with ``scan``,
             e.g. ``"mvsnet{scan:03d}_l3.ply"``), or several tried in order (per scan, the
             first that exists is used). None: :data:`DTU_PATTERNS`, i.e. ``scan{scan}.ply``
             (``cvptools reconstruct``'s output) and then ``mvsnet{scan:03d}_l3.ply`` (the
             DTU / MVSNet name); pass one pattern to use only that name.
-        threshold, spacing, max_dist, seed: see :func:`point_cloud_metrics`.
         error_dir: where to write error-coloured PLYs (``scan{n}_accuracy.ply``, ...).
 
     Returns:
         ``{"scans": {n: summary}, "mean": mean of each metric over the scans}``.
 
     Raises:
+        TypeError: ``settings`` is not a :class:`CloudMetricSettings`.
         FileNotFoundError: naming the first missing file (checked before any evaluation; for
             the reconstruction, every name tried).
         ValueError: an empty or malformed ``pattern``.
     """
+    _check_settings(settings)
     patterns = (DTU_PATTERNS if pattern is None else
                 (pattern,) if isinstance(pattern, str) else tuple(pattern))
     if not patterns:
@@ -614,7 +661,7 @@ def evaluate_dtu(
         if recon is None:
             raise FileNotFoundError(
                 f"{recon_dir}: no reconstruction of DTU scan {n} (tried {', '.join(names)}; "
-                "set the file name with --pattern)")
+                "set the file name with pattern=)")
         files = (recon,
                  root / "Points" / "stl" / f"stl{int(n):03d}_total.ply",
                  root / "ObsMask" / f"ObsMask{int(n)}_10.mat",
@@ -626,8 +673,7 @@ def evaluate_dtu(
     out = {}
     for n, (rec, stl, obs, pl) in jobs:
         prefix = None if error_dir is None else Path(error_dir) / f"scan{n}"
-        m = evaluate_point_cloud(rec, stl, obs, pl, None, threshold, spacing, max_dist, seed,
-                                 prefix)
+        m = evaluate_point_cloud(rec, stl, obs, pl, None, settings, error_ply_prefix=prefix)
         out[n] = m.summary()
     return {"scans": out, "mean": mean_summary(out.values())}
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from cvptools.geometry.warping import relative_projection
 from cvptools.pipeline._ply import PlyWriter
 
 __all__ = [
+    "FuseSettings",
     "FusionParams",
     "FusionResult",
     "PRESETS",
@@ -73,17 +75,17 @@ class FusionParams:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.conf <= 1.0:
-            raise ValueError(f"--conf must be in [0, 1], got {self.conf}")
+            raise ValueError(f"conf must be in [0, 1], got {self.conf}")
         if not self.reproj_px > 0:
-            raise ValueError(f"--reproj-px must be > 0, got {self.reproj_px}")
+            raise ValueError(f"reproj_px must be > 0, got {self.reproj_px}")
         if not self.rel_depth > 0:
-            raise ValueError(f"--rel-depth must be > 0, got {self.rel_depth}")
+            raise ValueError(f"rel_depth must be > 0, got {self.rel_depth}")
         if int(self.min_views) != self.min_views or self.min_views < 0:
-            raise ValueError(f"--min-views must be an integer >= 0, got {self.min_views}")
+            raise ValueError(f"min_views must be an integer >= 0, got {self.min_views}")
         if int(self.num_src) != self.num_src or self.num_src < 0:
-            raise ValueError(f"--num-src must be an integer >= 0, got {self.num_src}")
+            raise ValueError(f"num_src must be an integer >= 0, got {self.num_src}")
         if self.min_views > self.num_src:
-            raise ValueError(f"--min-views {self.min_views} exceeds --num-src {self.num_src}")
+            raise ValueError(f"min_views={self.min_views} exceeds num_src={self.num_src}")
 
 
 #: Presets: ``dtu`` follows MVSNet practice on DTU (49 views, dense overlap); ``tanks`` keeps
@@ -98,9 +100,13 @@ PRESETS: dict[str, FusionParams] = {
 
 
 def fusion_params(preset: str = "dtu", **overrides) -> FusionParams:
-    """A preset with some fields replaced (``None`` values are ignored)."""
+    """A preset with some fields replaced (``None`` values are ignored).
+
+    Raises:
+        ValueError: an unknown ``preset``, or a field value :class:`FusionParams` refuses.
+    """
     if preset not in PRESETS:
-        raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     return dataclasses.replace(PRESETS[preset],
                                **{k: v for k, v in overrides.items() if v is not None})
 
@@ -335,17 +341,56 @@ class FusionResult:
     params: FusionParams | None = None
 
 
+@dataclass(frozen=True)
+class FuseSettings:
+    """How :func:`fuse_depth_maps` runs and what it writes, besides the thresholds
+    (:class:`FusionParams`).
+
+    Attributes:
+        normals: write per-point normals.
+        device: where the geometry runs (a :class:`torch.device` or a name such as ``"cpu"``).
+        dtype: floating-point dtype of the geometry (float32: ~1e-4 px at 1600 px, far below
+            the thresholds).
+        cache_size: source depth maps kept in memory (an int >= 1).
+        chunk: reference pixels checked at once, bounding the temporaries' memory (an
+            int >= 1).
+        progress: a tqdm bar over the reference views.
+
+    Raises:
+        ValueError: naming the field, for a value out of range or of the wrong type.
+    """
+
+    normals: bool = True
+    device: torch.device | str = "cpu"
+    dtype: torch.dtype = torch.float32
+    cache_size: int = 4
+    chunk: int = 1 << 19
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("normals", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        try:
+            object.__setattr__(self, "device", torch.device(self.device))
+        except (RuntimeError, TypeError):
+            raise ValueError(f"device must be a torch.device or a device name such as 'cpu' "
+                             f"or 'cuda:0', got {self.device!r}") from None
+        if not (isinstance(self.dtype, torch.dtype) and self.dtype.is_floating_point):
+            raise ValueError(f"dtype must be a floating-point torch.dtype, got {self.dtype!r}")
+        for name in ("cache_size", "chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+
+
 def fuse_depth_maps(
     scene_dir: str | os.PathLike,
     out_ply: str | os.PathLike,
     params: FusionParams | None = None,
-    normals: bool = True,
-    device: torch.device | str = "cpu",
-    dtype: torch.dtype = torch.float32,
-    view_ids: list[int] | None = None,
-    cache_size: int = 4,
-    progress: bool = True,
-    chunk: int = 1 << 19,
+    settings: FuseSettings = FuseSettings(),
+    *,
+    view_ids: Sequence[int] | None = None,
 ) -> FusionResult:
     """Fuse a scene's depth maps into one PLY (see the module docstring).
 
@@ -353,26 +398,32 @@ def fuse_depth_maps(
         scene_dir: the inference output of one scene (``OUT/{scene}``).
         out_ply: target PLY (written atomically).
         params: thresholds (default: the ``dtu`` preset).
-        normals: write per-point normals.
-        device: where the geometry runs.
-        dtype: geometry dtype (float32: ~1e-4 px at 1600 px, far below the thresholds).
+        settings: normals, device, dtype, memory bounds and progress (:class:`FuseSettings`).
         view_ids: reference views to fuse (default all; sources are always all views).
-        cache_size: source depth maps kept in memory.
-        progress: tqdm bar over reference views.
-        chunk: reference pixels checked at once (bounds the temporaries' memory).
 
     Returns:
         A :class:`FusionResult`.
+
+    Raises:
+        TypeError: ``params`` is not a :class:`FusionParams` or ``settings`` not a
+            :class:`FuseSettings`.
+        FileNotFoundError / ValueError: missing or inconsistent inputs in ``scene_dir``, or a
+            ``view_ids`` entry that is not a view of the scene.
     """
     from tqdm.auto import tqdm
 
-    params = params or PRESETS["dtu"]
-    maps = DepthMapSet(scene_dir, cache_size)
+    params = PRESETS["dtu"] if params is None else params
+    if not isinstance(params, FusionParams):
+        raise TypeError(f"params must be a FusionParams or None, got {type(params).__name__}")
+    if not isinstance(settings, FuseSettings):
+        raise TypeError(f"settings must be a FuseSettings, got {type(settings).__name__}")
+    normals, device, dtype = settings.normals, settings.device, settings.dtype
+    progress, chunk = settings.progress, settings.chunk
+    maps = DepthMapSet(scene_dir, settings.cache_size)
     refs = maps.view_ids if view_ids is None else [int(v) for v in view_ids]
     for v in refs:
         if v not in maps.pairs:
             raise ValueError(f"view {v} is not a view of {scene_dir}")
-    device = torch.device(device)
     result = FusionResult(Path(out_ply), params=params)
     comment = (f"cvptools fuse conf>{params.conf} reproj<{params.reproj_px}px "
                f"rel<{params.rel_depth} views>={params.min_views}")

@@ -40,6 +40,10 @@ centred by default (``crop="center"``: ``top = (H - H') // 2``, ``left = (W - W'
 at the top-left corner (``crop="top-left"``), with the principal point shifted accordingly
 (:meth:`~cvptools.geometry.camera.Camera.crop`).
 
+Settings: :class:`InferSettings` holds everything :func:`infer_scene` is told besides the
+scene, the output root and the network (views, size, crop, device, resumption, progress), so
+one value serves every scene of a dataset (:func:`infer_scenes`).
+
 Multi-process inference: under ``torchrun`` (environment variables ``RANK``, ``WORLD_SIZE``,
 ``LOCAL_RANK``) rank ``r`` handles the views ``r::world_size`` of each scene; no process group
 is needed. Only rank 0 prints, shows progress and writes ``pair.txt`` and ``infer.json``.
@@ -47,7 +51,6 @@ is needed. Only rank 0 prints, shows progress and writes ``pair.txt`` and ``infe
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time
@@ -63,11 +66,12 @@ from cvptools.data.io import write_cam_txt, write_image, write_pair_txt, write_p
 from cvptools.data.scene import MVSScene
 from cvptools.geometry.camera import crop_intrinsics, scale_intrinsics
 from cvptools.geometry.sampling import plan_pyramid
-from cvptools.models.cvp import PRECISIONS, CVPConfig, CVPMVSNet
+from cvptools.models import PRECISIONS, CVPConfig, CVPMVSNet
 
 __all__ = [
     "CROP_MODES",
     "TIMING_SOURCES",
+    "InferSettings",
     "InputPlan",
     "InferenceResult",
     "bundled_weights_path",
@@ -124,7 +128,8 @@ def resolve_device(name: str | torch.device | None = "auto", local_rank: int = 0
     torchrun process).
 
     Raises:
-        ValueError: for an unknown name or CUDA requested but not available.
+        ValueError: for an unknown name or CUDA requested but not available (naming
+            ``device``).
     """
     if isinstance(name, torch.device):
         return name
@@ -135,15 +140,15 @@ def resolve_device(name: str | torch.device | None = "auto", local_rank: int = 0
         return torch.device("cpu")
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {name}: CUDA is not available on this machine "
-                             "(use --device cpu)")
+            raise ValueError(f"device={name!r}: CUDA is not available on this machine "
+                             "(use device='cpu')")
         if name == "cuda":
             return torch.device("cuda", local_rank % torch.cuda.device_count())
         try:
             return torch.device(name)
         except RuntimeError:
-            raise ValueError(f"--device {name!r} is not a valid device") from None
-    raise ValueError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+            raise ValueError(f"device={name!r} is not a valid device") from None
+    raise ValueError(f"device must be auto, cpu or cuda[:N], got {name!r}")
 
 
 # ------------------------------------------------------------------------------ model
@@ -154,6 +159,7 @@ def bundled_weights_path() -> Path:
 
 def load_model(
     weights: str | os.PathLike | None = None,
+    *,
     legacy: bool = False,
     levels: int | str = "auto",
     planes: int | None = None,
@@ -168,7 +174,7 @@ def load_model(
             Read with :func:`cvptools.models.released.load_any_checkpoint`, so both cvptools
             checkpoints and the released CVP-MVSNet format work (a released checkpoint runs
             with the released numerics).
-        legacy: force the released implementation's numerics (DESIGN.md section 4).
+        legacy: force the released implementation's numerics (docs/design.md section 4).
         levels: pyramid levels including the input, or ``"auto"`` (coarsest near 80x64).
         planes: coarse fronto-parallel planes ``M`` (even). None: 96 (the paper's evaluation
             setting), except in legacy numerics, where the checkpoint's own count is kept (48
@@ -180,15 +186,16 @@ def load_model(
 
     Raises:
         FileNotFoundError: the checkpoint (or the bundled weights) is missing.
-        ValueError: an unreadable or incompatible checkpoint, or bad settings.
+        ValueError: an unreadable or incompatible checkpoint, or a bad argument (named in
+            the message).
     """
     if precision not in PRECISIONS:
-        raise ValueError(f"--precision must be one of {PRECISIONS}, got {precision!r}")
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if levels != "auto":
         try:
             levels = int(levels)
         except (TypeError, ValueError):
-            raise ValueError(f"--levels must be 'auto' or an integer, got {levels!r}") from None
+            raise ValueError(f"levels must be 'auto' or an integer, got {levels!r}") from None
     overrides: dict = {"levels": levels, "precision": precision}
     if planes is not None:
         overrides["coarse_planes"] = int(planes)
@@ -197,11 +204,12 @@ def load_model(
     CVPConfig(**overrides)  # validate the overrides before touching any file
     if weights is None:
         if legacy:
-            raise ValueError("--legacy needs --weights (a released-format checkpoint)")
+            raise ValueError("legacy=True needs weights= (a released-format checkpoint)")
         path = bundled_weights_path()
         if not path.is_file():
             raise FileNotFoundError(
-                f"bundled weights {path} are not installed yet; pass --weights CHECKPOINT"
+                f"bundled weights {path} are not installed yet; pass weights= (a checkpoint "
+                "file)"
             )
         net = CVPMVSNet.pretrained()
     else:
@@ -213,8 +221,9 @@ def load_model(
         net = load_any_checkpoint(path, True if legacy else None)
     if planes is None and getattr(net.config, "legacy", None) is None:
         overrides["coarse_planes"] = 96
-    # These fields are read at forward time, so replacing the config is enough.
-    net.config = dataclasses.replace(net.config, **overrides)
+    changed = {k: v for k, v in overrides.items() if getattr(net.config, k) != v}
+    if changed:
+        net = net.with_config(**changed)
     return net.to(device).eval()
 
 
@@ -333,24 +342,24 @@ def plan_input(
         ValueError: a bad ``crop`` or ``levels``, or an image too small for the pyramid.
     """
     if crop not in CROP_MODES:
-        raise ValueError(f"--crop must be one of {CROP_MODES}, got {crop!r}")
+        raise ValueError(f"crop must be one of {CROP_MODES}, got {crop!r}")
     th, tw = (int(height), int(width)) if size is None else (int(size[0]), int(size[1]))
     if th < 1 or tw < 1:
-        raise ValueError(f"--size must be positive, got {tw}x{th}")
+        raise ValueError(f"size must be positive (height, width), got {(th, tw)}")
 
     def resolve(h: int, w: int) -> int:
         return plan_pyramid(h, w) if levels == "auto" else int(levels)
 
     n = resolve(th, tw)
     if n < 1:
-        raise ValueError(f"--levels must be >= 1, got {levels}")
+        raise ValueError(f"levels must be >= 1, got {levels}")
     for _ in range(4):  # auto levels of the cropped size may differ: iterate to a fixed point
         f = 2**n
         ch, cw = th - th % f, tw - tw % f
         if ch < f or cw < f:
             raise ValueError(
                 f"image size {tw}x{th} is too small for {n} pyramid levels (needs at least "
-                f"{f}x{f}); use fewer --levels or a larger --size"
+                f"{f}x{f}); use fewer pyramid levels or a larger input size"
             )
         m = resolve(ch, cw)
         if m == n:
@@ -394,6 +403,74 @@ def _depth_limits(depth: np.ndarray, fallback: tuple[float, float]) -> tuple[flo
         return fallback
     lo, hi = np.percentile(depth[ok], [1.0, 99.0])
     return (float(lo), float(hi)) if hi > lo else fallback
+
+
+@dataclass(frozen=True)
+class InferSettings:
+    """How :func:`infer_scene` runs, besides the scene, the output root and the network.
+
+    The network's own settings (pyramid levels, coarse planes, precision, upsampling) are
+    those of its :class:`~cvptools.models.CVPConfig` (see :func:`load_model`).
+
+    Attributes:
+        num_views: views per reference view, reference included (an int >= 2; source views
+            repeat when ``pair.txt`` lists fewer).
+        size: resize target ``(height, width)`` in px before the crop, or None to keep the
+            images' size.
+        crop: where the crop to a multiple of ``2^levels`` sits, one of :data:`CROP_MODES`
+            (see :func:`plan_input`).
+        device: where the inputs go (a :class:`torch.device` or a name such as ``"cpu"``,
+            ``"cuda:0"``); None = the network's device.
+        overwrite: recompute finished views and accept results of other settings in the
+            output folder (the previous timing is then discarded); False resumes.
+        progress: a tqdm bar over the views (rank 0 only).
+        weights_name: what the weights are called in ``infer.json`` (part of the settings
+            compared on resume); None = ``"bundled"``.
+
+    Raises:
+        ValueError: naming the field, for a value out of range or of the wrong type.
+    """
+
+    num_views: int = 5
+    size: tuple[int, int] | None = None
+    crop: str = "center"
+    device: torch.device | str | None = None
+    overwrite: bool = False
+    progress: bool = True
+    weights_name: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.num_views, bool) or not isinstance(self.num_views, (int, np.integer)):
+            raise ValueError(f"num_views must be an int >= 2, got {self.num_views!r}")
+        if self.num_views < 2:
+            raise ValueError(f"num_views must be >= 2 (the reference and a source view), "
+                             f"got {self.num_views}")
+        object.__setattr__(self, "num_views", int(self.num_views))
+        if self.size is not None:
+            try:
+                h, w = (int(x) for x in self.size)
+            except (TypeError, ValueError):
+                raise ValueError(f"size must be None or (height, width) in px, "
+                                 f"got {self.size!r}") from None
+            if h < 1 or w < 1:
+                raise ValueError(f"size must be positive (height, width), got {(h, w)}")
+            object.__setattr__(self, "size", (h, w))
+        if self.crop not in CROP_MODES:
+            raise ValueError(f"crop must be one of {CROP_MODES}, got {self.crop!r}")
+        if self.device is not None and not isinstance(self.device, torch.device):
+            try:
+                torch.device(self.device)
+            except (RuntimeError, TypeError):
+                raise ValueError(f"device must be None, a torch.device or a device name such "
+                                 f"as 'cpu' or 'cuda:0', got {self.device!r}") from None
+        for name in ("overwrite", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.weights_name is not None:
+            if not isinstance(self.weights_name, (str, os.PathLike)):
+                raise ValueError(f"weights_name must be None or a str, "
+                                 f"got {self.weights_name!r}")
+            object.__setattr__(self, "weights_name", str(self.weights_name))
 
 
 @dataclass
@@ -468,20 +545,28 @@ def _settings(plan: InputPlan, model: CVPMVSNet, num_views: int, weights: str | 
     }
 
 
+def _check_call(model: object, settings: object, rank: int, world_size: int) -> None:
+    """TypeError / ValueError for arguments of :func:`infer_scene` of the wrong kind."""
+    if not isinstance(model, torch.nn.Module):
+        raise TypeError(f"model must be a CVPMVSNet, got {type(model).__name__} (the arguments "
+                        "are scene, out_root, model, settings)")
+    if not isinstance(settings, InferSettings):
+        raise TypeError(f"settings must be an InferSettings, got {type(settings).__name__}")
+    if isinstance(world_size, bool) or not isinstance(world_size, int) or world_size < 1:
+        raise ValueError(f"world_size must be an int >= 1, got {world_size!r}")
+    if isinstance(rank, bool) or not isinstance(rank, int) or not 0 <= rank < world_size:
+        raise ValueError(f"rank must be an int in [0, world_size={world_size}), got {rank!r}")
+
+
 def infer_scene(
     scene: MVSScene | str | os.PathLike,
     out_root: str | os.PathLike,
     model: CVPMVSNet,
-    num_views: int = 5,
-    size: tuple[int, int] | None = None,
-    crop: str = "center",
-    device: torch.device | str | None = None,
-    overwrite: bool = False,
+    settings: InferSettings = InferSettings(),
+    *,
+    view_ids: Sequence[int] | None = None,
     rank: int = 0,
     world_size: int = 1,
-    progress: bool = True,
-    view_ids: Sequence[int] | None = None,
-    weights_name: str | None = None,
 ) -> InferenceResult:
     """Depth and confidence of every view of one scene (see the module docstring).
 
@@ -489,18 +574,11 @@ def infer_scene(
         scene: an :class:`~cvptools.data.scene.MVSScene` or its folder.
         out_root: output root; the scene goes to ``out_root/{scene.name}``.
         model: the network (eval mode); its ``config.levels`` may be ``"auto"``.
-        num_views: views per reference, reference included (source views repeat when
-            ``pair.txt`` lists fewer).
-        size: optional resize target ``(height, width)`` in px.
-        crop: ``"center"`` or ``"top-left"`` (see :func:`plan_input`).
-        device: where the inputs go; None = the model's device.
-        overwrite: recompute finished views (and accept changed settings; the previous
-            timing is then discarded).
+        settings: views, size, crop, device, resumption and progress
+            (:class:`InferSettings`).
+        view_ids: restrict to these views (default: all views of ``pair.txt``).
         rank: this process's rank; it handles views ``rank::world_size``.
         world_size: number of processes.
-        progress: tqdm bar over the views (rank 0 only).
-        view_ids: restrict to these views (default: all views of ``pair.txt``).
-        weights_name: recorded in ``infer.json`` (settings check on resume).
 
     Returns:
         An :class:`InferenceResult`; its ``timing`` is what rank 0 writes to ``infer.json``
@@ -508,24 +586,26 @@ def infer_scene(
         were computed; module docstring).
 
     Raises:
+        TypeError: ``model`` is not a network or ``settings`` not an :class:`InferSettings`.
         FileNotFoundError / ValueError: a malformed scene (missing cameras, bad depth ranges,
-            images of different sizes), or an output folder holding results of other settings
-            without ``overwrite``.
+            images of different sizes), a bad ``rank`` / ``world_size``, or an output folder
+            holding results of other settings without ``settings.overwrite``.
     """
     from tqdm.auto import tqdm
 
+    _check_call(model, settings, rank, world_size)
     if not isinstance(scene, MVSScene):
         scene = MVSScene(scene)
-    if int(num_views) < 2:
-        raise ValueError(f"--views must be >= 2 (the reference and a source), got {num_views}")
+    num_views, overwrite, progress = settings.num_views, settings.overwrite, settings.progress
     height, width = scene_image_size(scene)
     levels = model.config.levels
-    plan = plan_input(height, width, size, levels, crop)
+    plan = plan_input(height, width, settings.size, levels, settings.crop)
+    device = settings.device
     if device is None:
         device = next(model.parameters()).device
     device = torch.device(device)
     out_dir = Path(out_root) / scene.name
-    settings = json.loads(json.dumps(_settings(plan, model, num_views, weights_name)))
+    recorded = json.loads(json.dumps(_settings(plan, model, num_views, settings.weights_name)))
     meta_path = out_dir / INFER_JSON
     old = None
     if meta_path.is_file() and not overwrite:
@@ -534,11 +614,11 @@ def infer_scene(
         except (OSError, ValueError):
             old = None
         if isinstance(old, dict):
-            diff = [k for k in settings if old.get(k) != settings[k]]
+            diff = [k for k in recorded if old.get(k) != recorded[k]]
             if diff:
                 raise ValueError(
                     f"{out_dir}: holds results inferred with other settings ({', '.join(diff)} "
-                    "differ); pass --overwrite to recompute, or choose another --out"
+                    "differ); pass overwrite=True to recompute, or choose another output root"
                 )
     # Settings equal (checked above) or no overwrite: the previous timing may be reused.
     previous_timing = _previous_timing(old)
@@ -547,7 +627,7 @@ def infer_scene(
     if rank == 0:
         write_pair_txt(out_dir / "pair.txt",
                        {v.id: list(zip(v.source_ids, v.scores)) for v in scene.views})
-        meta = {**settings, "source": str(scene.root.resolve())}
+        meta = {**recorded, "source": str(scene.root.resolve())}
         if previous_timing:  # kept while this run works, so an interruption loses nothing
             meta["timing"] = previous_timing
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
@@ -563,7 +643,7 @@ def infer_scene(
                 _write_view_inputs(scene, vid, plan, sample, paths)
             result.skipped.append(vid)
             continue
-        sample = scene.sample(vid, int(num_views) - 1, size=(th, tw), crop=crop_box)
+        sample = scene.sample(vid, num_views - 1, size=(th, tw), crop=crop_box)
         t0 = time.perf_counter()
         with torch.inference_mode():
             out = model(
@@ -588,7 +668,7 @@ def infer_scene(
     result.timing, result.timing_source = _merge_timing(
         previous_timing, result.seconds, len(result.computed), world_size, str(device))
     if rank == 0 and result.computed:  # otherwise the file written above is already final
-        meta = {**settings, "source": str(scene.root.resolve()), "timing": result.timing}
+        meta = {**recorded, "source": str(scene.root.resolve()), "timing": result.timing}
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
     return result
 
@@ -607,14 +687,27 @@ def infer_scenes(
     path: str | os.PathLike,
     out_root: str | os.PathLike,
     model: CVPMVSNet,
-    **kwargs,
+    settings: InferSettings = InferSettings(),
+    *,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> list[InferenceResult]:
     """:func:`infer_scene` over every scene :func:`discover_scenes` finds under ``path``.
 
     All scenes are opened (and so validated) before any inference starts.
+
+    Args:
+        path: one scene, a folder of scenes or a folder of such folders.
+        out_root: output root; scene ``S`` goes to ``out_root/S``.
+        model: the network.
+        settings: the :class:`InferSettings` of every scene.
+        rank: this process's rank (see :func:`infer_scene`).
+        world_size: number of processes.
     """
+    _check_call(model, settings, rank, world_size)
     scenes = open_scenes(path)
-    return [infer_scene(s, out_root, model, **kwargs) for s in scenes]
+    return [infer_scene(s, out_root, model, settings, rank=rank, world_size=world_size)
+            for s in scenes]
 
 
 def open_scenes(path: str | os.PathLike) -> list[MVSScene]:

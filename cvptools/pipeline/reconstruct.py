@@ -15,6 +15,10 @@ says where it comes from (a key of :data:`~cvptools.pipeline.infer.TIMING_SOURCE
 ``"unknown"``, with ``seconds_per_view: null``, when every view was resumed and no earlier run
 recorded a timing.
 
+:class:`ReconstructSettings` gathers the settings of the three steps (an
+:class:`~cvptools.pipeline.infer.InferSettings`, the fusion thresholds, the evaluation's), so one
+value serves every scene of a dataset.
+
 Under torchrun every rank infers its share of the views; rank 0 then waits for the others
 (a gloo barrier when ``MASTER_ADDR`` is set, else by polling for the finished views) and
 fuses and evaluates alone.
@@ -26,25 +30,73 @@ import json
 import os
 import re
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
 from cvptools.data.scene import MVSScene
-from cvptools.models.cvp import CVPMVSNet
+from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import (
     DEPTH_THRESHOLDS,
+    CloudMetricSettings,
     evaluate_depth_dir,
     evaluate_point_cloud,
     mean_summary,
     write_json,
 )
-from cvptools.pipeline.fuse import FusionParams, fuse_depth_maps, fusion_params
-from cvptools.pipeline.infer import InferenceResult, infer_scene, open_scenes, view_paths
+from cvptools.pipeline.fuse import FuseSettings, FusionParams, fuse_depth_maps, fusion_params
+from cvptools.pipeline.infer import (
+    InferenceResult,
+    InferSettings,
+    infer_scene,
+    open_scenes,
+    view_paths,
+)
 
-__all__ = ["SceneReport", "reconstruct", "reconstruct_scene", "reconstruct_scenes",
-           "wait_for_views"]
+__all__ = ["ReconstructSettings", "SceneReport", "reconstruct", "reconstruct_scene",
+           "reconstruct_scenes", "wait_for_views"]
+
+
+@dataclass(frozen=True)
+class ReconstructSettings:
+    """How :func:`reconstruct_scene` infers, fuses and evaluates a scene.
+
+    Attributes:
+        infer: the inference settings (views, size, crop, device, resumption, progress;
+            :class:`~cvptools.pipeline.infer.InferSettings`). Fusion runs on the same device
+            (the CPU when ``infer.device`` is None) and shows progress alike.
+        fusion: fusion thresholds; None = the ``dtu`` preset, or ``synthetic`` for scenes with
+            a ``scene.json``.
+        evaluate: compute metrics where ground truth exists.
+        threshold: f-score threshold of the point-cloud metrics (scene unit, mm; > 0).
+        dtu_eval: DTU evaluation data root (``Points/stl``, ``ObsMask``) for ``scan{n}``
+            scenes, or None.
+
+    Raises:
+        ValueError: naming the field, for a value out of range or of the wrong type.
+    """
+
+    infer: InferSettings = InferSettings()
+    fusion: FusionParams | None = None
+    evaluate: bool = True
+    threshold: float = 0.5
+    dtu_eval: str | os.PathLike | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.infer, InferSettings):
+            raise ValueError(f"infer must be an InferSettings, got {type(self.infer).__name__}")
+        if self.fusion is not None and not isinstance(self.fusion, FusionParams):
+            raise ValueError(f"fusion must be None or a FusionParams, "
+                             f"got {type(self.fusion).__name__}")
+        if not isinstance(self.evaluate, bool):
+            raise ValueError(f"evaluate must be True or False, got {self.evaluate!r}")
+        CloudMetricSettings(threshold=self.threshold)  # the same check, naming "threshold"
+        object.__setattr__(self, "threshold", float(self.threshold))
+        if self.dtu_eval is not None and not isinstance(self.dtu_eval, (str, os.PathLike)):
+            raise ValueError(f"dtu_eval must be None or a folder, got {self.dtu_eval!r}")
+
 
 
 @dataclass
@@ -118,61 +170,66 @@ def _dtu_scan(name: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def _check_settings(settings: object) -> ReconstructSettings:
+    if not isinstance(settings, ReconstructSettings):
+        raise TypeError(f"settings must be a ReconstructSettings, got "
+                        f"{type(settings).__name__}")
+    return settings
+
+
 def reconstruct_scene(
     scene: MVSScene | str | os.PathLike,
     out_root: str | os.PathLike,
     model: CVPMVSNet,
-    num_views: int = 5,
-    size: tuple[int, int] | None = None,
-    crop: str = "center",
-    device: torch.device | str | None = None,
-    overwrite: bool = False,
-    fusion: FusionParams | None = None,
-    evaluate: bool = True,
-    threshold: float = 0.5,
-    dtu_eval: str | os.PathLike | None = None,
+    settings: ReconstructSettings = ReconstructSettings(),
+    *,
     rank: int = 0,
     world_size: int = 1,
-    progress: bool = True,
-    weights_name: str | None = None,
 ) -> SceneReport | None:
     """Infer, fuse and evaluate one scene (module docstring).
 
     Args:
         scene: an :class:`~cvptools.data.scene.MVSScene` or its folder.
         out_root: output root.
-        model: the network (see :func:`~cvptools.pipeline.infer.infer_scene`, as for the
-            arguments ``num_views``, ``size``, ``crop``, ``device``, ``overwrite``, ``rank``,
-            ``world_size``, ``progress`` and ``weights_name``).
-        fusion: fusion thresholds (default: the ``dtu`` preset; ``synthetic`` for scenes with
-            a ``scene.json``).
-        evaluate: compute metrics where ground truth exists.
-        threshold: f-score threshold (scene unit, mm).
-        dtu_eval: DTU evaluation data root (``Points/stl``, ``ObsMask``) for ``scan{n}`` scenes.
+        model: the network (see :func:`~cvptools.pipeline.infer.infer_scene`).
+        settings: inference, fusion and evaluation settings (:class:`ReconstructSettings`).
+        rank: this process's rank (see :func:`~cvptools.pipeline.infer.infer_scene`).
+        world_size: number of processes.
 
     Returns:
         A :class:`SceneReport` on rank 0, None on other ranks.
+
+    Raises:
+        TypeError: ``settings`` is not a :class:`ReconstructSettings` (or ``model`` not a
+            network).
+        FileNotFoundError / ValueError: as :func:`~cvptools.pipeline.infer.infer_scene` and
+            the evaluation's inputs.
     """
+    _check_settings(settings)
     if not isinstance(scene, MVSScene):
         scene = MVSScene(scene)
     synthetic_meta = scene.root / "scene.json"
+    fusion = settings.fusion
     if fusion is None:
         fusion = fusion_params("synthetic" if synthetic_meta.is_file() else "dtu")
-    inf = infer_scene(scene, out_root, model, num_views, size, crop, device, overwrite, rank,
-                      world_size, progress, weights_name=weights_name)
+    inf = infer_scene(scene, out_root, model, settings.infer, rank=rank, world_size=world_size)
     if world_size > 1:
         wait_for_views(inf.out_dir, scene.view_ids)
     if rank != 0:
         return None
     ply = Path(out_root) / f"{scene.name}.ply"
     t0 = time.perf_counter()
-    fused = fuse_depth_maps(inf.out_dir, ply, fusion, progress=progress,
-                            device=device if device is not None else "cpu")
+    device = settings.infer.device
+    fuse = FuseSettings(device="cpu" if device is None else device,
+                        progress=settings.infer.progress)
+    fused = fuse_depth_maps(inf.out_dir, ply, fusion, fuse)
     report = SceneReport(scene.name, inf, ply, fused.num_points,
                          fuse_seconds=time.perf_counter() - t0)
     report.extra["fusion"] = {"conf": fusion.conf, "reproj_px": fusion.reproj_px,
                               "rel_depth": fusion.rel_depth, "min_views": fusion.min_views}
-    if evaluate:
+    metric = CloudMetricSettings(threshold=settings.threshold)
+    dtu_eval = settings.dtu_eval
+    if settings.evaluate:
         t0 = time.perf_counter()
         eval_dir = inf.out_dir / "eval"
         if any(v.depth_path is not None for v in scene.views):
@@ -186,7 +243,7 @@ def reconstruct_scene(
                 except ValueError:
                     raise ValueError(f"{synthetic_meta}: not valid JSON") from None
             eval_dir.mkdir(parents=True, exist_ok=True)
-            m = evaluate_point_cloud(ply, gt_ply, bounds=bounds, threshold=threshold,
+            m = evaluate_point_cloud(ply, gt_ply, bounds=bounds, settings=metric,
                                      error_ply_prefix=eval_dir / "cloud")
             report.cloud = m.summary()
         elif dtu_eval is not None and _dtu_scan(scene.name) is not None:
@@ -196,7 +253,7 @@ def reconstruct_scene(
             m = evaluate_point_cloud(
                 ply, root / "Points" / "stl" / f"stl{n:03d}_total.ply",
                 root / "ObsMask" / f"ObsMask{n}_10.mat", root / "ObsMask" / f"Plane{n}.mat",
-                threshold=threshold, error_ply_prefix=eval_dir / "cloud",
+                settings=metric, error_ply_prefix=eval_dir / "cloud",
             )
             report.cloud = m.summary()
         report.eval_seconds = time.perf_counter() - t0
@@ -205,22 +262,29 @@ def reconstruct_scene(
 
 
 def reconstruct_scenes(
-    scenes,
+    scenes: Iterable[MVSScene | str | os.PathLike],
     out_root: str | os.PathLike,
     model: CVPMVSNet,
-    **kwargs,
+    settings: ReconstructSettings = ReconstructSettings(),
+    *,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> dict[str, SceneReport]:
-    """:func:`reconstruct_scene` over ``scenes`` (folders or :class:`MVSScene`); writes
-    ``out_root/metrics.json`` (per scene and the mean of the cloud metrics).
+    """:func:`reconstruct_scene` over ``scenes`` (folders or
+    :class:`~cvptools.data.scene.MVSScene`) with the same ``settings``; with
+    ``settings.evaluate`` writes ``out_root/metrics.json`` (per scene and the mean of the
+    cloud metrics).
 
-    Returns ``{scene: report}`` (empty on ranks other than 0).
+    Returns:
+        ``{scene: report}`` (empty on ranks other than 0).
     """
+    _check_settings(settings)
     reports = {}
     for s in scenes:
-        r = reconstruct_scene(s, out_root, model, **kwargs)
+        r = reconstruct_scene(s, out_root, model, settings, rank=rank, world_size=world_size)
         if r is not None:
             reports[r.scene] = r
-    if reports and kwargs.get("evaluate", True):
+    if reports and settings.evaluate:
         summary = {name: r.to_dict() for name, r in reports.items()}
         clouds = [r.cloud for r in reports.values() if r.cloud]
         mean = {"cloud": mean_summary(clouds) if clouds else None}
@@ -232,9 +296,14 @@ def reconstruct(
     path: str | os.PathLike,
     out_root: str | os.PathLike,
     model: CVPMVSNet,
-    **kwargs,
+    settings: ReconstructSettings = ReconstructSettings(),
+    *,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> dict[str, SceneReport]:
     """:func:`reconstruct_scenes` over every scene under ``path`` (one scene, a folder of
     scenes, DTU test or Tanks and Temples layout). All scenes are opened (validated) before
     inference starts."""
-    return reconstruct_scenes(open_scenes(path), out_root, model, **kwargs)
+    _check_settings(settings)
+    return reconstruct_scenes(open_scenes(path), out_root, model, settings, rank=rank,
+                              world_size=world_size)

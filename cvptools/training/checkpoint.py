@@ -112,7 +112,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     except Exception as exc:  # torch raises many exception types for damaged files
         raise ValueError(
             f"{path}: corrupted or truncated checkpoint ({type(exc).__name__}); the previous "
-            "epoch_XXX.pt in the same folder can be resumed with --resume FILE"
+            "epoch_XXX.pt in the same folder can be resumed with resume=FILE"
         ) from None
     return _check_payload(payload, path)
 

@@ -40,7 +40,8 @@ DEVICES = ("auto", "cpu", "cuda")
 
 @dataclass
 class TrainConfig:
-    """Everything that determines a training run (defaults: the paper's recipe, DESIGN.md 1.9).
+    """Everything that determines a training run (defaults: the paper's recipe,
+    docs/design.md sec. 1, item 9).
 
     Attributes:
         dataset: one of :data:`DATASETS`.
@@ -152,7 +153,7 @@ class TrainConfig:
         need(self.precision in TRAIN_PRECISIONS,
              f"precision must be one of {TRAIN_PRECISIONS}, got {self.precision!r}")
         need(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
-        from cvptools.models.cvp import NORM_STATS
+        from cvptools.models.config import NORM_STATS
 
         need(self.val_norm_stats in NORM_STATS,
              f"val_norm_stats must be one of {NORM_STATS}, got {self.val_norm_stats!r}")
@@ -186,7 +187,7 @@ class TrainConfig:
         need(self.batch_size % self.accumulate == 0,
              f"batch_size {self.batch_size} must be divisible by accumulate {self.accumulate}")
         if self.dataset in ("dtu", "mvsnet"):
-            need(bool(self.data_root), f"dataset {self.dataset!r} needs data_root (--data-root)")
+            need(bool(self.data_root), f"dataset {self.dataset!r} needs data_root=")
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict:
@@ -218,7 +219,7 @@ class TrainConfig:
 
     def model_config(self):
         """The :class:`~cvptools.models.CVPConfig` of the network this config trains."""
-        from cvptools.models.cvp import CVPConfig
+        from cvptools.models.config import CVPConfig
 
         return CVPConfig(
             levels=self.levels,

@@ -187,8 +187,8 @@ class Trainer:
             raise ValueError("a fresh run needs a TrainConfig")
         elif (self.out / "last.pt").exists():
             raise ValueError(
-                f"{self.out} already holds a run (last.pt); pass --resume to continue it or "
-                "choose another --out"
+                f"{self.out} already holds a run (last.pt); pass resume= to continue it or "
+                "choose another out="
             )
         self.cfg = cfg
         self.ctx = dist_ctx or init_distributed(cfg.device)
@@ -224,7 +224,7 @@ class Trainer:
                 continue
             if k not in RESUME_MUTABLE:
                 raise ValueError(
-                    f"--resume: {k} = {v!r} differs from the run's {sd[k]!r}; only "
+                    f"resume: {k} = {v!r} differs from the run's {sd[k]!r}; only "
                     f"{', '.join(RESUME_MUTABLE)} may change when resuming"
                 )
             apply[k] = changes[k]
@@ -470,7 +470,7 @@ class Trainer:
                     if self._skipped_run >= MAX_SKIPPED_STEPS:
                         raise TrainingDiverged(
                             f"{self._skipped_run} consecutive steps had non-finite gradients "
-                            f"(precision {cfg.precision}; try a lower --lr, --grad-clip or "
+                            f"(precision {cfg.precision}; try a lower lr=, grad_clip= or "
                             "fp32); the last good checkpoint is "
                             f"{self.out / 'last.pt'}")
                 else:

@@ -2,7 +2,7 @@
 
 For a reference pixel at its depth, the source view sees the 3D point at its *projection*;
 moving ``r`` px both ways along the epipolar line and intersecting those pixels' rays with the
-reference ray bounds the depths the next level searches (DESIGN.md section 1, item 6). The
+reference ray bounds the depths the next level searches (docs/design.md section 1, item 6). The
 numbers come from :func:`cvptools.geometry.epipolar_geometry`,
 :func:`cvptools.geometry.depth_at_source_pixel` and
 :func:`cvptools.geometry.residual_search_range`, evaluated for arbitrary (also sub-pixel)

@@ -6,6 +6,7 @@ Each case runs ``python -m cvptools`` in a subprocess on a tiny hand-written sce
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -129,3 +130,75 @@ def test_evaluate_with_a_bad_mask_file(tmp_path, capsys):
     err = _main_error(capsys, "evaluate", "--ply", tmp_path / "a.ply", "--gt",
                       tmp_path / "a.ply", "--obs-mask", tmp_path / "m.mat")
     assert "m.mat" in err and "not a readable .mat file" in err
+
+
+# Bad values the library refuses naming its own arguments: the CLI names the flags.
+FLAG_CASES = {
+    "legacy_without_weights": (["infer", "{scene}", "--out", "{out}", "--legacy"],
+                               "--legacy needs --weights (a released-format checkpoint)"),
+    "views": (["infer", "{scene}", "--out", "{out}", "--views", "1"], "--views must be >= 2"),
+    "device": (["infer", "{scene}", "--out", "{out}", "--device", "tpu"],
+               "--device must be auto, cpu or cuda[:N]"),
+    "levels": (["infer", "{scene}", "--out", "{out}", "--levels", "many"],
+               "--levels must be 'auto' or an integer"),
+    "planes": (["infer", "{scene}", "--out", "{out}", "--planes", "7"],
+               "--planes must be an even int"),
+    "reconstruct_views": (["reconstruct", "{scene}", "--out", "{out}", "--views", "0"],
+                          "--views must be >= 2"),
+    "reconstruct_threshold": (["reconstruct", "{scene}", "--out", "{out}", "--threshold", "0"],
+                              "--threshold must be > 0"),
+    "fuse_conf": (["fuse", "{scene}", "--out", "{out}/c.ply", "--conf", "2"],
+                  "--conf must be in [0, 1]"),
+    "fuse_views": (["fuse", "{scene}", "--out", "{out}/c.ply", "--min-views", "5",
+                    "--num-src", "2"], "--min-views 5 exceeds --num-src 2"),
+    "evaluate_threshold": (["evaluate", "--ply", "{scene}/a.ply", "--gt", "{scene}/a.ply",
+                            "--threshold", "0"], "--threshold must be > 0"),
+    "evaluate_seed": (["evaluate", "--ply", "{scene}/a.ply", "--gt", "{scene}/a.ply",
+                       "--seed", "-1"], "--seed must be an int >= 0"),
+    "demo_views": (["demo", "--out", "{out}", "--views", "1"], "--views must be an int >= 2"),
+    "demo_planes": (["demo", "--out", "{out}", "--planes", "5"], "--planes must be an even int"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FLAG_CASES))
+def test_library_argument_errors_name_the_flag(case, tmp_path, capsys):
+    args, needle = FLAG_CASES[case]
+    scene = make_scene(tmp_path / "s")
+    err = _main_error(capsys, *(a.format(scene=scene, out=tmp_path / "out") for a in args))
+    assert needle in err, err
+    assert not re.search(r"\b[a-z_]+=", err), err  # no library argument name left
+    assert not list(tmp_path.glob("out/**/*.pfm"))
+
+
+@pytest.mark.parametrize("command", ["infer", "demo"])
+def test_missing_bundled_weights_name_the_flag(command, tmp_path, capsys, monkeypatch):
+    import cvptools.pipeline.demo as demo
+    import cvptools.pipeline.infer as infer
+
+    missing = tmp_path / "missing.pt"
+    monkeypatch.setattr(infer, "bundled_weights_path", lambda: missing)
+    monkeypatch.setattr(demo, "bundled_weights_path", lambda: missing)
+    args = {"infer": ["infer", make_scene(tmp_path / "s"), "--out", tmp_path / "out"],
+            "demo": ["demo", "--out", tmp_path / "out", "--quiet"]}[command]
+    err = _main_error(capsys, *args)
+    assert "bundled weights" in err and "not installed yet" in err, err
+    assert "pass --weights" in err and "weights=" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_name_flags_rewrites_only_argument_names():
+    from cvptools.cli import name_flags
+
+    flags = {"legacy": "--legacy", "weights": "--weights", "min_views": "--min-views",
+             "num_src": "--num-src", "crop": "--crop", "device": "--device"}
+    assert name_flags("crop must be one of ('center',)", flags) == \
+        "--crop must be one of ('center',)"
+    assert name_flags("legacy=True needs weights= (a file)", flags) == \
+        "--legacy needs --weights (a file)"
+    assert name_flags("min_views=4 exceeds num_src=3", flags) == "--min-views 4 exceeds --num-src 3"
+    assert name_flags("device='cuda': no CUDA (use device='cpu')", flags) == \
+        "--device cuda: no CUDA (use --device cpu)"
+    # Words that are not argument references stay: later words, paths, longer names.
+    for text in ("cropping failed", "the crop is empty", "/data/weights=1/x.pt: missing",
+                 "devices differ"):
+        assert name_flags(text, flags) == text

@@ -94,3 +94,25 @@ def test_feature_pyramid_runs_the_shared_net_per_level():
         for v in range(3):
             torch.testing.assert_close(out[1][b, v], fnet(half[b, v][None])[0])
             torch.testing.assert_close(out[0][b, v], fnet(images[b, v][None])[0])
+
+
+def test_feature_net_has_one_plain_forward():
+    """No fast-path switches on the layer: fast inference is the engine's."""
+    net = FeatureNet()
+    for attr in ("fast_inference", "tile_pixels", "channels_last", "_forward_fast",
+                 "_can_run_fast"):
+        assert not hasattr(net, attr), attr
+    torch.manual_seed(2)
+    x = torch.rand(1, 3, 6, 8)
+    with torch.no_grad():
+        assert torch.equal(net.eval()(x), net.layers(x))
+
+
+def test_layers_do_not_import_the_engine():
+    """The engine builds on the layers, never the reverse."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cvptools.layers; "
+            "assert not [m for m in sys.modules if m.startswith('cvptools.engine')]")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -11,7 +11,7 @@ from cvptools.layers import CostRegularization3D
 
 
 def _reference_forward(net, x):
-    """The DESIGN.md sec. 2 table written with functional ops on the module's weights."""
+    """The docs/design.md sec. 2 table written with functional ops on the module's weights."""
 
     def bn_relu(y, bn):
         y = F.batch_norm(y, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0,
@@ -74,3 +74,66 @@ def test_odd_sizes_are_refused(shape):
 def test_wrong_channels_name_the_argument():
     with pytest.raises(ValueError, match="cost"):
         CostRegularization3D()(torch.zeros(1, 8, 4, 4, 4))
+
+
+def test_definition_names_and_state_dict_keys():
+    """The topology is data: the block names in order, the head, and the released state-dict
+    keys (``conv0.0.weight``, ``conv0.1.running_mean``, ``conv5.0.weight``, ``prob0.bias``)."""
+    R = CostRegularization3D
+    assert R.BLOCK_NAMES == ("conv0", "conv0a", "conv1", "conv2", "conv2a", "conv3", "conv4",
+                             "conv4a", "conv5", "conv6")
+    assert R.HEAD == "prob0"
+    assert tuple(n for op, n in R.TOPOLOGY if op == "block") == R.BLOCK_NAMES
+    assert R.TOPOLOGY[-1] == ("head", "prob0")
+    bn = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+    want = [k for n in R.BLOCK_NAMES for k in [f"{n}.0.weight"] + [f"{n}.1.{p}" for p in bn]]
+    assert list(R().state_dict()) == want + ["prob0.weight", "prob0.bias"]
+    net = R()
+    assert [type(getattr(net, n)[0]).__name__ for n in R.BLOCK_NAMES] == (
+        ["Conv3d"] * 8 + ["ConvTranspose3d"] * 2)
+    assert net.conv1[0].stride == net.conv6[0].stride == (2, 2, 2)
+    assert net.conv6[0].output_padding == (2 - 1,) * 3
+
+
+def test_run_wires_the_topology_through_abstract_ops():
+    """``run`` is the one interpreter of TOPOLOGY: a recording set of ops sees every step in
+    order, the skips handed back to ``add`` as ``keep`` returned them."""
+    calls = []
+
+    class Record:
+        def block(self, name, x):
+            calls.append(("block", name, x))
+            return name
+
+        def keep(self, name, x):
+            calls.append(("keep", name, x))
+            return f"kept {x}"
+
+        def add(self, x, kept):
+            calls.append(("add", x, kept))
+            return f"{x}+"
+
+        def head(self, x):
+            calls.append(("head", x))
+            return "logits"
+
+    inputs = ["cost"]
+    assert CostRegularization3D.run(Record(), inputs) == "logits" and inputs == []
+    assert calls == [
+        ("block", "conv0", "cost"), ("block", "conv0a", "conv0"), ("keep", "c0", "conv0a"),
+        ("block", "conv1", "conv0a"), ("block", "conv2", "conv1"), ("block", "conv2a", "conv2"),
+        ("keep", "c2", "conv2a"), ("block", "conv3", "conv2a"), ("block", "conv4", "conv3"),
+        ("block", "conv4a", "conv4"), ("block", "conv5", "conv4a"),
+        ("add", "conv5", "kept conv2a"), ("block", "conv6", "conv5+"),
+        ("add", "conv6", "kept conv0a"), ("head", "conv6+"),
+    ]
+
+
+def test_inference_forward_equals_the_autograd_forward():
+    """The plain forward adds skips in place with autograd off: the same bits."""
+    torch.manual_seed(3)
+    net = randomise_batchnorm(CostRegularization3D().eval(), 3)
+    x = torch.randn(1, 16, 4, 8, 10)
+    with torch.no_grad():
+        fast = net(x)
+    assert torch.equal(fast, net(x).detach())

@@ -8,7 +8,7 @@ from cvp_scenes import calibrate, plane_sample
 
 from cvptools.losses import multilevel_depth_loss
 from cvptools.models import CVPConfig, CVPMVSNet
-from cvptools.models.cvp import BF16_FLOAT32_LEVELS
+from cvptools.models.config import BF16_FLOAT32_LEVELS
 
 TINY = dict(levels=2, coarse_planes=8, feature_channels=(4, 4))
 

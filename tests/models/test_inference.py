@@ -7,7 +7,9 @@ import weakref
 import torch
 from cvp_scenes import calibrate, plane_sample
 
-from cvptools.layers import _fastconv as fc
+import cvptools.engine
+import cvptools.models.cvp as cvp_module
+from cvptools.engine import FastEngine, PlainEngine, tiling
 from cvptools.models import CVPConfig, CVPMVSNet
 
 
@@ -41,16 +43,32 @@ def test_inference_matches_the_plain_forward():
 
 
 def test_tiled_inference_matches_untiled(monkeypatch):
+    """Feature tiles of <= 150 px windows (row bands) and the regulariser streamed in 2-row
+    chunks (a fast engine with those knobs) give the untiled forward's results."""
+    engine = [FastEngine()]
+
+    def resolve(name, device):
+        return PlainEngine() if name == "plain" else engine[0]
+
+    monkeypatch.setattr(cvptools.engine, "resolve_engine", resolve)
+    if hasattr(cvp_module, "resolve_engine"):
+        monkeypatch.setattr(cvp_module, "resolve_engine", resolve)
+    planned = []
+
+    def bands(h, w, d, budget, halo, align=1):
+        planned.append((h, w))
+        return max(1, 150 // w), w
+
+    monkeypatch.setattr(tiling, "plan_tiles", bands)
     net, s = _net_and_sample()
     with torch.no_grad():
         whole = net(*_args(s))
-        # Feature tiles of <= 150 px windows, the regulariser streamed in 2-row chunks.
-        net.feature_net.tile_pixels = 150
-        net.regularizer.chunk_bytes = 1
-        monkeypatch.setattr(fc, "plan_tiles", lambda h, w, d, budget, halo, align=1: (
-            max(1, 150 // w), w
-        ))
-        tiled = net(*_args(s))
+        assert not planned
+        engine[0] = FastEngine(tile_pixels=150, chunk_bytes=1)
+        tiled_net = CVPMVSNet(net.config).eval()
+        tiled_net.load_state_dict(net.state_dict())
+        tiled = tiled_net(*_args(s))
+    assert planned
     _compare(tiled, whole)
 
 

@@ -19,16 +19,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from cvptools.geometry.camera import Camera, scale_intrinsics
+from cvptools.geometry.warping import warp_to_reference
+from cvptools.layers.cost_volume import variance_cost_volume
 from cvptools.layers.pyramid import image_pyramid
 from cvptools.layers.regression import window_confidence
-from cvptools.models import CVPConfig, CVPMVSNet
+from cvptools.models import CVPConfig, CVPMVSNet, legacy_config
 from cvptools.models.legacy import (
     TRAINING_INTERVAL,
     LegacyOptions,
     coarse_planes,
-    legacy_config,
-    legacy_cost_volume,
-    legacy_warp,
     level_cameras,
     scalar_depth_interval,
     scalar_residual_hypotheses,
@@ -151,8 +150,9 @@ def test_released_features_and_isolated_levels():
             f = net.feature_net(pyr[lvl][0])
             assert (f[:1] - _arr(z, f"int/ref_features_L{lvl}")).abs().max() < 1e-6
             c = level_cameras(cams, lvl, True)
-            cost = legacy_cost_volume(
-                f[None, 0], f[None, 1:], c.view(0), c[:, 1:], _arr(z, f"int/hypos_L{lvl}"), opts
+            cost = variance_cost_volume(
+                f[None, 0], f[None, 1:], c.view(0), c[:, 1:], _arr(z, f"int/hypos_L{lvl}"),
+                opts.variance_options(),
             )
             logits = net.regularizer(cost)
             assert _rel(logits, _arr(z, f"int/cost_reg_L{lvl}")) < 1e-5, lvl
@@ -304,8 +304,10 @@ def test_variance_squares_the_reference_in_the_mean_term():
     srcs2 = Camera.stack([srcs.view(0), srcs.view(0)], 1)
     planes = torch.tensor([[3.0, 5.0]])
     # Identical cameras: every view samples pixel p at p, so warped = source features.
-    legacy = legacy_cost_volume(r, s, ref, srcs2, planes, LegacyOptions(variance=True))
-    paper = legacy_cost_volume(r, s, ref, srcs2, planes, LegacyOptions())
+    legacy = variance_cost_volume(
+        r, s, ref, srcs2, planes, LegacyOptions(variance=True).variance_options()
+    )
+    paper = variance_cost_volume(r, s, ref, srcs2, planes, LegacyOptions().variance_options())
     V = 3
     s1 = r**2 + s.sum(1)
     s2 = r**2 + (s**2).sum(1)
@@ -326,8 +328,10 @@ def test_count_all_views_counts_samples_outside_the_source_image():
     r = torch.full((1, 1, 6, 8), 0.3)
     s = torch.ones(1, 1, 1, 6, 8)
     planes = torch.tensor([[4.0, 6.0]])
-    paper = legacy_cost_volume(r, s, ref, far, planes, LegacyOptions())
-    counted = legacy_cost_volume(r, s, ref, far, planes, LegacyOptions(count_all_views=True))
+    paper = variance_cost_volume(r, s, ref, far, planes, LegacyOptions().variance_options())
+    counted = variance_cost_volume(
+        r, s, ref, far, planes, LegacyOptions(count_all_views=True).variance_options()
+    )
     assert torch.allclose(paper, torch.zeros_like(paper))  # only the reference: variance 0
     # Both views counted, the outside sample reads 0: (0.09 + 0) / 2 - (0.3 / 2)^2.
     assert torch.allclose(counted, torch.full_like(counted, 0.09 / 2 - 0.15**2))
@@ -340,8 +344,8 @@ def test_sampling_reads_pixel_x_at_x_w_over_w_minus_1_minus_half():
                           torch.arange(W, dtype=torch.float32), indexing="ij")
     feat = torch.stack([u, v])[None]  # features = their own coordinates
     planes = torch.tensor([[5.0]])
-    paper, _ = legacy_warp(feat, ref, srcs.view(0), planes, legacy_sampling=False)
-    legacy, valid = legacy_warp(feat, ref, srcs.view(0), planes, legacy_sampling=True)
+    paper, _ = warp_to_reference(feat, ref, srcs.view(0), planes, align_corners=True)
+    legacy, valid = warp_to_reference(feat, ref, srcs.view(0), planes, align_corners=False)
     assert torch.allclose(paper[0, :, 0], feat[0], atol=1e-5)
     xu, yv = u * W / (W - 1) - 0.5, v * H / (H - 1) - 0.5
     inside = (xu >= 0) & (xu <= W - 1) & (yv >= 0) & (yv <= H - 1)

@@ -6,6 +6,7 @@ import dataclasses
 import pytest
 import torch
 
+from cvptools.engine import resolve_engine
 from cvptools.models import CVPConfig, CVPMVSNet
 
 
@@ -22,10 +23,16 @@ def net():
     return n.eval()
 
 
+def _volume_stats(net, cost):
+    """The regulariser with per-volume statistics, as the model runs it in eval mode."""
+    engine = resolve_engine("auto", cost.device)
+    return engine.regularize(net.regularizer, cost, volume_stats=True)
+
+
 def test_volume_stats_match_train_mode_batchnorm_per_sample(net):
     cost = torch.rand(2, 16, 8, 8, 10)
     with torch.no_grad():
-        got = net._regularize(cost)
+        got = _volume_stats(net, cost)
         ref = copy.deepcopy(net.regularizer).train()
         want = torch.cat([ref(c[None]) for c in cost])
         running = net.regularizer(cost)  # plain eval: running statistics
@@ -36,7 +43,7 @@ def test_volume_stats_match_train_mode_batchnorm_per_sample(net):
 def test_volume_stats_leave_module_state_untouched(net):
     before = {k: v.clone() for k, v in net.state_dict().items()}
     with torch.no_grad():
-        net._regularize(torch.rand(1, 16, 8, 8, 10))
+        _volume_stats(net, torch.rand(1, 16, 8, 8, 10))
     after = net.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert not net.regularizer.training
@@ -48,8 +55,8 @@ def test_volume_stats_leave_module_state_untouched(net):
 def test_volume_stats_are_per_sample(net):
     cost = torch.rand(2, 16, 8, 8, 10)
     with torch.no_grad():
-        both = net._regularize(cost)
-        first = net._regularize(cost[:1])
+        both = _volume_stats(net, cost)
+        first = _volume_stats(net, cost[:1])
     torch.testing.assert_close(both[:1], first, rtol=1e-5, atol=1e-5)
 
 

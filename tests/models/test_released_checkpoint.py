@@ -31,7 +31,7 @@ needs_fixtures = pytest.mark.skipif(
 
 
 def _released_state(seed: int = 0) -> dict[str, torch.Tensor]:
-    """A state dict in the released naming, built by hand from DESIGN.md section 2/4."""
+    """A state dict in the released naming, built by hand from docs/design.md section 2/4."""
     g = torch.Generator().manual_seed(seed)
     sd: dict[str, torch.Tensor] = {}
     chans = [3, 64, 64, 64, 32, 32, 32, 16, 16, 16]

@@ -42,7 +42,7 @@ def scene3(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def random_checkpoint(tmp_path_factory) -> Path:
     """A randomly initialised network (8 coarse planes) saved as a cvptools checkpoint."""
-    from cvptools.models.cvp import CVPConfig, CVPMVSNet
+    from cvptools.models import CVPConfig, CVPMVSNet
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "random.pt"

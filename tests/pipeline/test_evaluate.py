@@ -86,3 +86,15 @@ def test_cli_default_pattern_reads_reconstruct_output(dtu_root, tmp_path, capsys
     assert main(args + ["--pattern", "mvsnet{scan:03d}_l3.ply"]) == 0
     saved = json.loads((tmp_path / "dtu.json").read_text())["dtu"]
     assert saved["scans"]["1"]["accuracy"] == pytest.approx(0.3)
+
+
+def test_missing_reconstruction_names_the_argument_and_the_cli_its_flag(dtu_root, tmp_path,
+                                                                         capsys):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError) as info:
+        evaluate_dtu(tmp_path / "empty", dtu_root, [1])
+    assert "pattern=" in str(info.value) and "--" not in str(info.value)
+    assert main(["evaluate", "--dtu-root", str(dtu_root), "--recon-dir",
+                 str(tmp_path / "empty"), "--scans", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--pattern)" in err and "pattern=" not in err, err

@@ -14,12 +14,15 @@ from cvptools.geometry.camera import Camera, scale_intrinsics
 from cvptools.pipeline._ply import read_ply
 from cvptools.pipeline.evaluate import BoxMask, point_cloud_metrics
 from cvptools.pipeline.fuse import (
+    FuseSettings,
     FusionParams,
     consistency_check,
     fuse_depth_maps,
     fused_points_per_view,
     fusion_params,
 )
+
+QUIET = FuseSettings(progress=False)
 
 
 def _gt(scene):
@@ -31,7 +34,7 @@ def _gt(scene):
 def test_fusing_gt_depth_reproduces_the_surface(scene8, tmp_path, gt_fusion_input):
     src = gt_fusion_input(scene8, tmp_path / "in")
     res = fuse_depth_maps(src, tmp_path / "gt.ply", FusionParams(conf=0.5, min_views=2),
-                          progress=False)
+                          QUIET)
     cloud = read_ply(tmp_path / "gt.ply")
     assert len(cloud["xyz"]) == res.num_points > 0.7 * 8 * 160 * 128
     assert cloud["rgb"].shape == (res.num_points, 3) and cloud["normals"] is not None
@@ -74,7 +77,7 @@ def test_consistency_check_removes_a_corrupted_view(scene8, tmp_path, gt_fusion_
 
     def far_points(params):
         """Points of the view off the surface by > 1 mm and by > 1 % (the check's bound)."""
-        res = fuse_depth_maps(src, tmp_path / "c.ply", params, progress=False)
+        res = fuse_depth_maps(src, tmp_path / "c.ply", params, QUIET)
         xyz = read_ply(tmp_path / "c.ply")["xyz"][fused_points_per_view(res)[bad]]
         pix, z = camera.project(torch.from_numpy(xyz)[None])
         u, v = pix[0].round().long().T
@@ -114,7 +117,7 @@ def test_consistency_check_on_a_plane():
 def test_ply_is_binary_little_endian_and_complete(scene8, tmp_path, gt_fusion_input):
     src = gt_fusion_input(scene8, tmp_path / "in")
     res = fuse_depth_maps(src, tmp_path / "out" / "c.ply", fusion_params("synthetic"),
-                          normals=False, view_ids=[0], progress=False)
+                          FuseSettings(normals=False, progress=False), view_ids=[0])
     raw = (tmp_path / "out" / "c.ply").read_bytes()
     header = raw[: raw.index(b"end_header\n") + 11].decode()
     assert "format binary_little_endian 1.0" in header
@@ -129,7 +132,7 @@ def test_missing_depth_map_is_named(scene8, tmp_path, gt_fusion_input):
     src = gt_fusion_input(scene8, tmp_path / "in")
     (src / "confidence" / "00000002.pfm").unlink()
     with pytest.raises(FileNotFoundError, match="00000002.pfm.*resume"):
-        fuse_depth_maps(src, tmp_path / "c.ply", progress=False)
+        fuse_depth_maps(src, tmp_path / "c.ply", settings=QUIET)
     assert not (tmp_path / "c.ply").exists()
 
 
@@ -145,11 +148,41 @@ def test_images_at_higher_resolution_than_depth_maps(scene8, tmp_path, gt_fusion
         K2 = scale_intrinsics(torch.from_numpy(cam.intrinsics), 2.0).numpy()
         write_cam_txt(src / "cams" / f"{name}_cam.txt", K2, cam.extrinsics, cam.depth_min,
                       cam.depth_interval, cam.num_depth, cam.depth_max)
-    fuse_depth_maps(src, tmp_path / "h.ply", FusionParams(conf=0.5, min_views=0),
-                    view_ids=[0, 1], progress=False)
+    fuse_depth_maps(src, tmp_path / "h.ply", FusionParams(conf=0.5, min_views=0), QUIET,
+                    view_ids=[0, 1])
     gt, box = _gt(scene8)
     xyz = read_ply(tmp_path / "h.ply")["xyz"]
     xyz = xyz[box.contains(xyz)]
     d, i = cKDTree(gt["xyz"]).query(xyz)
     to_surface = np.abs(((xyz - gt["xyz"][i]) * gt["normals"][i]).sum(1))
     assert np.median(to_surface) < 0.01, np.median(to_surface)
+
+
+@pytest.mark.parametrize("call, argument", [
+    (lambda: FusionParams(conf=1.5), "conf must be in [0, 1]"),
+    (lambda: FusionParams(reproj_px=0), "reproj_px must be > 0"),
+    (lambda: FusionParams(rel_depth=-1), "rel_depth must be > 0"),
+    (lambda: FusionParams(min_views=-1), "min_views must be"),
+    (lambda: FusionParams(num_src=1.5), "num_src must be"),
+    (lambda: FusionParams(min_views=5, num_src=2), "min_views=5 exceeds num_src=2"),
+    (lambda: fusion_params("nope"), "preset must be one of"),
+    (lambda: FuseSettings(normals=1), "normals must be"),
+    (lambda: FuseSettings(device="tpu:x"), "device must be"),
+    (lambda: FuseSettings(dtype=torch.int64), "dtype must be"),
+    (lambda: FuseSettings(cache_size=0), "cache_size must be an int >= 1"),
+    (lambda: FuseSettings(chunk=2.0), "chunk must be an int >= 1"),
+    (lambda: FuseSettings(progress=None), "progress must be"),
+])
+def test_fusion_errors_name_the_field_not_a_flag(call, argument):
+    with pytest.raises(ValueError) as info:
+        call()
+    msg = str(info.value)
+    assert msg.startswith(argument) and "--" not in msg, msg
+
+
+def test_fuse_depth_maps_refuses_swapped_arguments(tmp_path):
+    with pytest.raises(TypeError, match="settings must be a FuseSettings"):
+        fuse_depth_maps(tmp_path, tmp_path / "c.ply", None, FusionParams())
+    with pytest.raises(TypeError, match="params must be a FusionParams"):
+        fuse_depth_maps(tmp_path, tmp_path / "c.ply", QUIET)
+    assert FuseSettings(device="cpu").device == torch.device("cpu")

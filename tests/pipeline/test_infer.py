@@ -6,6 +6,7 @@ The network is randomly initialised (the bundled weights are tested, when instal
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from cvptools.cli import main
 from cvptools.data.io import read_cam_txt, read_image, read_pair_txt, read_pfm
 from cvptools.geometry.camera import Camera
 from cvptools.pipeline.infer import (
+    InferSettings,
     bundled_weights_path,
     discover_scenes,
     infer_scene,
@@ -36,7 +38,7 @@ def test_plan_input_centre_and_top_left_crops():
     assert auto.levels == 5 and auto.crop == (8, 0, 1184, 1600)
     with pytest.raises(ValueError, match="too small"):
         plan_input(12, 40, levels=4)
-    with pytest.raises(ValueError, match="--crop"):
+    with pytest.raises(ValueError, match="^crop must be one of"):
         plan_input(128, 160, crop="middle")
 
 
@@ -84,10 +86,9 @@ def inferred(scene3, random_checkpoint, tmp_path_factory):
     """The 3-view scene inferred by two simulated torchrun ranks."""
     out = tmp_path_factory.mktemp("infer")
     net = load_model(random_checkpoint, planes=8)
-    r0 = infer_scene(scene3, out, net, num_views=2, rank=0, world_size=2, progress=False,
-                     weights_name=str(random_checkpoint))
-    r1 = infer_scene(scene3, out, net, num_views=2, rank=1, world_size=2, progress=False,
-                     weights_name=str(random_checkpoint))
+    settings = InferSettings(num_views=2, progress=False, weights_name=str(random_checkpoint))
+    r0 = infer_scene(scene3, out, net, settings, rank=0, world_size=2)
+    r1 = infer_scene(scene3, out, net, settings, rank=1, world_size=2)
     return out, r0, r1
 
 
@@ -156,8 +157,8 @@ def test_reconstruct_cli_fuses_and_evaluates(inferred, random_checkpoint, capsys
 
 def test_resize_and_crop_reach_the_written_cameras(scene3, random_checkpoint, tmp_path):
     net = load_model(random_checkpoint, planes=8, levels=2)
-    r = infer_scene(scene3, tmp_path, net, num_views=2, size=(70, 90), view_ids=[0],
-                    progress=False)
+    r = infer_scene(scene3, tmp_path, net, InferSettings(num_views=2, size=(70, 90),
+                                                         progress=False), view_ids=[0])
     assert r.plan.crop == (1, 1, 68, 88) and r.computed == [0]
     f = view_paths(tmp_path / "scene3", 0)
     assert read_pfm(f["depth"]).shape == (68, 88)
@@ -177,7 +178,7 @@ def test_bundled_weights_accuracy(scene8, tmp_path):
     from cvptools.pipeline.evaluate import evaluate_depth_dir
 
     net = load_model(None)
-    infer_scene(scene8, tmp_path, net, num_views=5, progress=False)
+    infer_scene(scene8, tmp_path, net, InferSettings(num_views=5, progress=False))
     m = evaluate_depth_dir(tmp_path / "scene8", scene8)["mean"]
     assert m["mae"] < 10.0, m
     assert m["within_4"] > 0.5, m
@@ -197,7 +198,7 @@ def test_distributed_env_and_device(monkeypatch):
     with pytest.raises(ValueError, match="RANK < WORLD_SIZE"):
         distributed_env()
     assert resolve_device("cpu").type == "cpu"
-    with pytest.raises(ValueError, match="--device"):
+    with pytest.raises(ValueError, match="^device must be"):
         resolve_device("tpu")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA is not available"):
@@ -212,14 +213,15 @@ RELEASED = (Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures" /
 def test_released_checkpoint_with_legacy_numerics(scene3, tmp_path):
     net = load_model(RELEASED, legacy=True)
     assert net.config.legacy is not None and net.config.coarse_planes == 48  # its own count
-    r = infer_scene(scene3, tmp_path, net, num_views=3, view_ids=[1], progress=False,
-                    weights_name=str(RELEASED))
+    r = infer_scene(scene3, tmp_path, net, InferSettings(num_views=3, progress=False,
+                                                         weights_name=str(RELEASED)),
+                    view_ids=[1])
     assert r.computed == [1]
     depth = read_pfm(view_paths(tmp_path / "scene3", 1)["depth"])
     assert depth.shape == (128, 160) and np.isfinite(depth).all()
     meta = json.loads((tmp_path / "scene3" / "infer.json").read_text())
     assert meta["model"]["legacy"]["variance"] is True
-    with pytest.raises(ValueError, match="--legacy needs --weights"):
+    with pytest.raises(ValueError, match=r"legacy=True needs weights="):
         load_model(None, legacy=True)
 
 
@@ -231,15 +233,16 @@ def _timing(out: Path) -> dict | None:
 def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_path):
     # 64x80 input: one pyramid level, fast. Truth: the InferenceResult.seconds of each run.
     net = load_model(random_checkpoint, planes=8)
-    kw = dict(num_views=2, size=(64, 80), progress=False, weights_name=str(random_checkpoint))
-    r1 = infer_scene(scene3, tmp_path, net, view_ids=[0], **kw)
+    settings = InferSettings(num_views=2, size=(64, 80), progress=False,
+                             weights_name=str(random_checkpoint))
+    r1 = infer_scene(scene3, tmp_path, net, settings, view_ids=[0])
     t1 = _timing(tmp_path)
     assert t1["views"] == 1 and t1["seconds"] == pytest.approx(r1.seconds)
     assert t1["device"] == "cpu" and t1["world_size"] == 1
     assert r1.computed == [0] and r1.timing_source == "this run" and r1.timing == t1
 
     # Two more views on the same device: seconds and views add up.
-    r2 = infer_scene(scene3, tmp_path, net, **kw)
+    r2 = infer_scene(scene3, tmp_path, net, settings)
     t2 = _timing(tmp_path)
     assert r2.computed == [1, 2] and r2.skipped == [0]
     assert t2["views"] == 3 and t2["seconds"] == pytest.approx(r1.seconds + r2.seconds)
@@ -247,7 +250,7 @@ def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_p
     assert r2.timing_source == "this run and earlier runs (infer.json)" and r2.timing == t2
 
     # Nothing left to compute: the timing of the runs that computed the views is kept.
-    r3 = infer_scene(scene3, tmp_path, net, **kw)
+    r3 = infer_scene(scene3, tmp_path, net, settings)
     assert r3.computed == [] and r3.skipped == [0, 1, 2]
     assert _timing(tmp_path) == t2 and r3.timing == t2
     assert r3.timing_source == "earlier run (infer.json)"
@@ -258,13 +261,14 @@ def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_p
     meta["timing"]["device"] = "cuda:7"
     meta_path.write_text(json.dumps(meta))
     view_paths(tmp_path / "scene3", 2)["confidence"].unlink()  # view 2 unfinished again
-    r4 = infer_scene(scene3, tmp_path, net, **kw)
+    r4 = infer_scene(scene3, tmp_path, net, settings)
     assert r4.computed == [2] and r4.timing_source == "this run"
     assert _timing(tmp_path)["views"] == 1
     assert _timing(tmp_path)["seconds"] == pytest.approx(r4.seconds)
 
     # --overwrite: the previous timing (1 view on cpu) is discarded, not merged.
-    r5 = infer_scene(scene3, tmp_path, net, view_ids=[1], overwrite=True, **kw)
+    r5 = infer_scene(scene3, tmp_path, net, dataclasses.replace(settings, overwrite=True),
+                     view_ids=[1])
     assert r5.computed == [1] and r5.timing_source == "this run"
     assert _timing(tmp_path)["views"] == 1
     assert _timing(tmp_path)["seconds"] == pytest.approx(r5.seconds)
@@ -273,7 +277,7 @@ def test_resumed_runs_keep_and_merge_the_timing(scene3, random_checkpoint, tmp_p
     meta = json.loads(meta_path.read_text())
     del meta["timing"]
     meta_path.write_text(json.dumps(meta))
-    r6 = infer_scene(scene3, tmp_path, net, **kw)
+    r6 = infer_scene(scene3, tmp_path, net, settings)
     assert r6.computed == [] and r6.timing is None and r6.timing_source == "unknown"
     assert _timing(tmp_path) is None
     assert "plan" in json.loads(meta_path.read_text())  # the settings are still written
@@ -286,3 +290,73 @@ def test_load_model_upsampling_override():
     assert load_model(None, upsampling="bicubic").config.upsampling == "bicubic"
     with pytest.raises(ValueError, match="upsampling"):
         load_model("/nonexistent.pt", upsampling="nearest")
+
+
+# ------------------------------------------------------------------------------ arguments
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(num_views=1), "num_views"),
+    (dict(num_views=2.5), "num_views"),
+    (dict(num_views=True), "num_views"),
+    (dict(size=(0, 80)), "size"),
+    (dict(size="80x64"), "size"),
+    (dict(crop="middle"), "crop"),
+    (dict(device="tpu:x"), "device"),
+    (dict(overwrite=1), "overwrite"),
+    (dict(progress="no"), "progress"),
+    (dict(weights_name=3), "weights_name"),
+])
+def test_infer_settings_refuse_bad_fields_by_name(kwargs, field):
+    with pytest.raises(ValueError, match=rf"^{field} ") as info:
+        InferSettings(**kwargs)
+    assert "--" not in str(info.value)
+
+
+def test_infer_settings_normalise_and_stay_frozen():
+    s = InferSettings(num_views=np.int64(3), size=[64.0, 80], weights_name=Path("w.pt"))
+    assert (s.num_views, s.size, s.weights_name) == (3, (64, 80), "w.pt")
+    assert type(s.num_views) is int
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.num_views = 4  # type: ignore[misc]
+    assert InferSettings(device=torch.device("cpu")).device == torch.device("cpu")
+
+
+def test_infer_scene_refuses_the_old_positional_call(scene3, random_checkpoint, tmp_path):
+    net = load_model(random_checkpoint, planes=8)
+    with pytest.raises(TypeError, match="settings must be an InferSettings"):
+        infer_scene(scene3, tmp_path, net, 2)  # num_views in the settings' place
+    with pytest.raises(TypeError, match="model must be a CVPMVSNet"):
+        infer_scene(scene3, net, tmp_path)  # model and out_root swapped
+    with pytest.raises(ValueError, match="^rank must be"):
+        infer_scene(scene3, tmp_path, net, rank=2, world_size=2)
+    assert not (tmp_path / "scene3").exists()
+
+
+@pytest.mark.parametrize("call, argument", [
+    (lambda: load_model(None, precision="fp16"), "precision"),
+    (lambda: load_model(None, levels="many"), "levels"),
+    (lambda: load_model(None, legacy=True), "legacy=True needs weights="),
+    (lambda: plan_input(128, 160, crop="middle"), "crop"),
+    (lambda: plan_input(128, 160, size=(0, 10)), "size"),
+    (lambda: plan_input(128, 160, levels=0), "levels"),
+    (lambda: __import__("cvptools.pipeline.infer").pipeline.infer.resolve_device("tpu"),
+     "device"),
+])
+def test_library_errors_name_arguments_not_flags(call, argument):
+    with pytest.raises(ValueError) as info:
+        call()
+    msg = str(info.value)
+    assert msg.startswith(argument) and "--" not in msg, msg
+
+
+def test_load_model_returns_a_new_network_with_the_overrides(random_checkpoint):
+    from cvptools.models import CVPMVSNet
+
+    stored = CVPMVSNet.load(random_checkpoint)
+    net = load_model(random_checkpoint, planes=16, levels=2, precision="bf16")
+    assert (net.config.coarse_planes, net.config.levels, net.config.precision) == (16, 2, "bf16")
+    assert not net.training
+    for (k, a), b in zip(stored.state_dict().items(), net.state_dict().values()):
+        assert torch.equal(a, b), k
+    # Loading twice with other overrides leaves the first network as it was.
+    other = load_model(random_checkpoint, planes=8)
+    assert net.config.coarse_planes == 16 and other.config.coarse_planes == 8

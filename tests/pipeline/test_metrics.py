@@ -12,6 +12,7 @@ from scipy.spatial.distance import cdist, pdist
 from cvptools.pipeline._ply import read_ply, write_ply
 from cvptools.pipeline.evaluate import (
     BoxMask,
+    CloudMetricSettings,
     ObservationMask,
     depth_metrics,
     evaluate_point_cloud,
@@ -119,7 +120,8 @@ def test_box_mask_and_ply_round_trip(tmp_path):
     write_ply(tmp_path / "gt.ply", gt)
     write_ply(tmp_path / "rec.ply", rec, rgb=np.zeros((len(rec), 3), np.uint8))
     m = evaluate_point_cloud(tmp_path / "rec.ply", tmp_path / "gt.ply",
-                             bounds=[[-1, -1, -1], [5, 5, 1]], threshold=0.5,
+                             bounds=[[-1, -1, -1], [5, 5, 1]],
+                             settings=CloudMetricSettings(threshold=0.5),
                              error_ply_prefix=tmp_path / "err")
     assert m.num_in_mask == len(gt) and m.accuracy == pytest.approx(0.1, abs=1e-6)
     assert BoxMask(np.array([[0, 0, 0], [1, 1, 1]])).contains([[1, 1, 1], [1.01, 0, 0]]).tolist() \
@@ -167,3 +169,25 @@ def test_depth_edge_mask_marks_the_band_around_steps_and_holes():
         depth_edge_mask(flat, band=-1)
     with pytest.raises(ValueError, match="jump"):
         depth_edge_mask(flat, jump=0.0)
+
+
+@pytest.mark.parametrize("kwargs, argument", [
+    (dict(threshold=0), "threshold must be > 0"),
+    (dict(threshold=float("nan")), "threshold must be > 0"),
+    (dict(spacing=-0.2), "spacing must be > 0"),
+    (dict(max_dist="20"), "max_dist must be a number"),
+    (dict(seed=-1), "seed must be an int >= 0"),
+    (dict(seed=1.5), "seed must be an int >= 0"),
+])
+def test_cloud_metric_settings_name_the_field(kwargs, argument):
+    with pytest.raises(ValueError) as info:
+        CloudMetricSettings(**kwargs)
+    msg = str(info.value)
+    assert msg.startswith(argument) and "--" not in msg, msg
+    s = CloudMetricSettings(threshold=1, spacing=None, seed=np.int64(3))
+    assert (s.threshold, s.spacing, s.seed) == (1.0, None, 3) and type(s.seed) is int
+
+
+def test_evaluate_point_cloud_refuses_a_threshold_in_the_settings_place(tmp_path):
+    with pytest.raises(TypeError, match="settings must be a CloudMetricSettings"):
+        evaluate_point_cloud(tmp_path / "a.ply", tmp_path / "b.ply", None, None, None, 0.5)

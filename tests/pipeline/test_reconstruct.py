@@ -16,23 +16,24 @@ from scipy.io import savemat
 from cvptools.cli import main
 from cvptools.pipeline._ply import read_ply, write_ply
 from cvptools.pipeline.evaluate import evaluate_point_cloud
-from cvptools.pipeline.infer import load_model
-from cvptools.pipeline.reconstruct import reconstruct_scene
+from cvptools.pipeline.infer import InferSettings, load_model
+from cvptools.pipeline.reconstruct import ReconstructSettings, reconstruct_scene
 
 
 def test_resumed_reconstruction_reports_the_inference_timing(scene3, random_checkpoint,
                                                              tmp_path):
     net = load_model(random_checkpoint, planes=8)
-    kw = dict(num_views=2, size=(64, 80), progress=False, weights_name=str(random_checkpoint))
+    settings = ReconstructSettings(InferSettings(num_views=2, size=(64, 80), progress=False,
+                                                 weights_name=str(random_checkpoint)))
     metrics = tmp_path / "scene3" / "metrics.json"
-    first = reconstruct_scene(scene3, tmp_path, net, **kw)
+    first = reconstruct_scene(scene3, tmp_path, net, settings)
     spv = first.inference.seconds / 3  # truth: the network time of the run that computed them
     m1 = json.loads(metrics.read_text())
     assert m1["views_computed"] == 3 and m1["seconds_per_view"] == pytest.approx(spv)
     assert m1["timing_source"] == "this run"
 
     # Every view resumed: the number is still that of the run that computed the views.
-    second = reconstruct_scene(scene3, tmp_path, net, **kw)
+    second = reconstruct_scene(scene3, tmp_path, net, settings)
     m2 = json.loads(metrics.read_text())
     assert m2["views_computed"] == 0 and m2["views_skipped"] == 3
     assert m2["seconds_per_view"] == pytest.approx(spv)
@@ -44,7 +45,7 @@ def test_resumed_reconstruction_reports_the_inference_timing(scene3, random_chec
     meta = json.loads(meta_path.read_text())
     del meta["timing"]
     meta_path.write_text(json.dumps(meta))
-    reconstruct_scene(scene3, tmp_path, net, **kw)
+    reconstruct_scene(scene3, tmp_path, net, settings)
     m3 = json.loads(metrics.read_text())
     assert m3["seconds_per_view"] is None and m3["timing_source"] == "unknown"
 
@@ -87,3 +88,23 @@ def test_reconstruct_output_is_evaluated_with_default_flags(scene3, random_check
             assert got[k] is None
         else:
             assert got[k] == pytest.approx(want[k])
+
+
+@pytest.mark.parametrize("kwargs, argument", [
+    (dict(infer=5), "infer must be an InferSettings"),
+    (dict(fusion="dtu"), "fusion must be None or a FusionParams"),
+    (dict(evaluate="yes"), "evaluate must be True or False"),
+    (dict(threshold=0), "threshold must be > 0"),
+    (dict(dtu_eval=3), "dtu_eval must be None or a folder"),
+])
+def test_reconstruct_settings_name_the_field(kwargs, argument):
+    with pytest.raises(ValueError) as info:
+        ReconstructSettings(**kwargs)
+    msg = str(info.value)
+    assert msg.startswith(argument) and "--" not in msg, msg
+    assert ReconstructSettings(threshold=2).threshold == 2.0
+
+
+def test_reconstruct_scene_refuses_infer_settings_in_place_of_its_own(scene3, tmp_path):
+    with pytest.raises(TypeError, match="settings must be a ReconstructSettings"):
+        reconstruct_scene(scene3, tmp_path, None, InferSettings())

@@ -61,3 +61,18 @@ def test_user_errors_are_one_line(tmp_path, capsys):
     assert rc == 2 and "no checkpoint" in capsys.readouterr().err
     rc = module_main(["--out", str(tmp_path / "d"), "--dataset", "dtu"])
     assert rc == 2 and "data_root" in capsys.readouterr().err
+
+
+def test_config_errors_name_the_flags_given(tmp_path, capsys):
+    rc = module_main(["--out", str(tmp_path / "a"), *tiny_flags(num_views=1)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "--num-views must be >= 2" in err, err
+    # A field from a --config file keeps its name: no flag was given for it.
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"num_views": 1}))
+    i = tiny_flags().index("--num-views")
+    flags = tiny_flags()[:i] + tiny_flags()[i + 2:]
+    rc = module_main(["--out", str(tmp_path / "b"), "--config", str(cfg), *flags])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("cvptools train: error: num_views must be >= 2"), err

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cvptools.layers import _rowstream as rs
+from cvptools.engine import rowstream as rs
 
 
 def _chunks(x: torch.Tensor, sizes: list[int]) -> list[torch.Tensor]:

@@ -7,9 +7,8 @@ conv) and convolves them together with the next rows it is given, with no paddin
 rows. Explicit zero rows stand in for the padding above the first and below the last row, so
 the result equals the whole-volume convolution up to float rounding, with no work done twice.
 
-Every buffer is a chunk of rows, so each allocation stays small (below the allocator's mmap
-threshold, see :func:`cvptools.runtime.tune_cpu_allocator`): the heap recycles it instead of
-faulting fresh pages in for every tile, and peak memory does not grow with the image.
+Every buffer is a chunk of rows, so each allocation stays small and peak memory does not
+grow with the image.
 
 The row dimension is ``-2`` (``H`` of ``(N, C, H, W)`` or ``(B, C, D, H, W)``). A node takes
 rows in order with ``push`` and returns the output rows it can complete (or ``None``);
@@ -23,7 +22,10 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-__all__: list[str] = []
+__all__ = [
+    "ROW", "RowConv", "RowConvTranspose", "RowQueue", "join_rows", "memory_format_of",
+    "narrow_rows", "rows_of", "zero_rows",
+]
 
 ROW = -2  # the streamed dimension
 

@@ -1,0 +1,193 @@
+"""The inference engines: who runs the feature network and the regulariser, and how."""
+
+from __future__ import annotations
+
+import abc
+import warnings
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+from torch import nn
+
+from cvptools.engine import fastconv
+from cvptools.engine import features as feat
+from cvptools.engine import regularizer as reg
+from cvptools.layers.regularization import per_sample_batch_stats
+
+__all__ = ["ENGINES", "Engine", "FastEngine", "PlainEngine", "resolve_engine"]
+
+#: Accepted engine names of :func:`resolve_engine`.
+ENGINES = ("auto", "plain", "fast")
+
+
+class Engine(abc.ABC):
+    """Runs a feature network and a regulariser for a model.
+
+    Attributes:
+        name: ``"plain"`` or ``"fast"``.
+    """
+
+    name: ClassVar[str]
+
+    @abc.abstractmethod
+    def features(
+        self,
+        feature_net: nn.Module,
+        images: torch.Tensor,
+        memory_format: torch.memory_format = torch.contiguous_format,
+    ) -> torch.Tensor:
+        """Features of ``(N, 3, H, W)`` images: ``(N, F, H, W)`` in ``memory_format``, in the
+        active autocast dtype when autocast is on, else ``images.dtype``."""
+
+    @abc.abstractmethod
+    def regularize(
+        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+    ) -> torch.Tensor:
+        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``.
+
+        ``volume_stats`` True: every BatchNorm normalises with each sample's own statistics
+        (:func:`~cvptools.layers.regularization.per_sample_batch_stats`); False: the module
+        as it is (eval mode: the running statistics).
+        """
+
+    def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
+        """Whether a call with ``module`` would take a fast path now (grad mode included)."""
+        return False
+
+
+def _plain_features(
+    feature_net: nn.Module, images: torch.Tensor, memory_format: torch.memory_format
+) -> torch.Tensor:
+    return feature_net(images).contiguous(memory_format=memory_format)
+
+
+def _plain_regularize(
+    regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool
+) -> torch.Tensor:
+    if volume_stats:
+        return per_sample_batch_stats(regularizer, cost)
+    return regularizer(cost)
+
+
+@dataclass(frozen=True)
+class PlainEngine(Engine):
+    """The modules' own forwards everywhere (any device, training and autograd included)."""
+
+    name: ClassVar[str] = "plain"
+
+    def features(
+        self,
+        feature_net: nn.Module,
+        images: torch.Tensor,
+        memory_format: torch.memory_format = torch.contiguous_format,
+    ) -> torch.Tensor:
+        return _plain_features(feature_net, images, memory_format)
+
+    def regularize(
+        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+    ) -> torch.Tensor:
+        return _plain_regularize(regularizer, cost, volume_stats)
+
+
+@dataclass(frozen=True)
+class FastEngine(Engine):
+    """The fast CPU inference paths (same function as the plain modules up to float rounding).
+
+    They apply with autograd off to a :class:`~cvptools.layers.FeatureNet` /
+    :class:`~cvptools.layers.CostRegularization3D` of the expected structure in eval mode
+    (:meth:`takes_fast_path`); any other call runs the plain module. Convolutions of float32
+    and bfloat16 CPU tensors are fused oneDNN primitives; a failure of one raises.
+
+    Attributes:
+        tile_pixels: most pixels per feature-network conv call (a tile's window with its
+            halo of one pixel per conv); None runs the whole batch at once. 2^16 px of the
+            widest (64-channel) layer is 16 MiB of float32 activations per call.
+        chunk_bytes: cost volumes whose full-resolution buffer (the widest full-resolution
+            channel count, the compute dtype) exceeds this many bytes stream through the
+            regulariser in chunks of rows so sized (the encoder's 6 overlap rows included);
+            None runs whole volumes. The default, 16 MiB, bounds the memory of a chunk
+            whatever the image size, and still gives 44 rows a chunk at 640x480 (8
+            hypotheses, float32; 14 at 1600 px wide), so the encoder's recomputed overlap
+            is a small share of the work.
+        channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
+            fast layout).
+    """
+
+    tile_pixels: int | None = 2**16
+    chunk_bytes: int | None = 16 << 20
+    channels_last: bool = True
+    name: ClassVar[str] = "fast"
+
+    def __post_init__(self) -> None:
+        for field in ("tile_pixels", "chunk_bytes"):
+            v = getattr(self, field)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{field} must be None or an int >= 1, got {v!r}")
+
+    def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
+        return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)
+
+    def features(
+        self,
+        feature_net: nn.Module,
+        images: torch.Tensor,
+        memory_format: torch.memory_format = torch.contiguous_format,
+    ) -> torch.Tensor:
+        if not feat.can_run_fast(feature_net):
+            return _plain_features(feature_net, images, memory_format)
+        return feat.fast_features(feature_net, images, memory_format, self.tile_pixels,
+                                  self.channels_last)
+
+    def regularize(
+        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+    ) -> torch.Tensor:
+        if not reg.can_run_fast(regularizer, volume_stats):
+            return _plain_regularize(regularizer, cost, volume_stats)
+        regularizer.check_cost(cost)
+        if volume_stats:
+            return reg.regularize_volume_stats(regularizer, cost, self.channels_last)
+        return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes)
+
+
+def resolve_engine(name: str, device: torch.device | str) -> Engine:
+    """The engine called ``name`` for tensors on ``device``.
+
+    Args:
+        name: ``"plain"`` (the modules' own forwards), ``"fast"`` (the fast CPU paths) or
+            ``"auto"`` (``"fast"`` on CPU when the oneDNN probe passes, else ``"plain"``).
+        device: where the model's tensors live (never touched: only its type is read).
+
+    Returns:
+        A :class:`PlainEngine` or a default :class:`FastEngine`.
+
+    Raises:
+        ValueError: an unknown ``name``; ``"fast"`` on a non-CPU device, or where the oneDNN
+            probe (:func:`~cvptools.engine.fastconv.probe_onednn`) failed.
+
+    Warns:
+        RuntimeWarning: ``"auto"`` on CPU when the probe failed (naming the op and why);
+            the plain engine is used.
+    """
+    if name not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {name!r}")
+    if name == "plain":
+        return PlainEngine()
+    device = torch.device(device)
+    if device.type != "cpu":
+        if name == "fast":
+            raise ValueError(
+                f"engine='fast' runs on CPU only (its paths are made fast for CPU), got device "
+                f"{device}; use engine='auto' or 'plain'"
+            )
+        return PlainEngine()
+    probe = fastconv.probe_onednn()
+    if not probe.ok:
+        if name == "fast":
+            raise ValueError(f"engine='fast' needs {probe.op}, which failed: {probe.reason}")
+        warnings.warn(
+            f"engine='auto': {probe.op} failed its check ({probe.reason}); "
+            f"using the plain engine", RuntimeWarning, stacklevel=2,
+        )
+        return PlainEngine()
+    return FastEngine()

@@ -1,0 +1,95 @@
+"""Fast CPU inference of :class:`~cvptools.layers.FeatureNet`.
+
+Each conv fused with its LeakyReLU (:func:`~cvptools.engine.fastconv.conv`) in
+``channels_last`` layout, at most ``tile_pixels`` pixels per conv call: images one after
+another, large images in spatial tiles with a halo of one pixel per conv, which reproduces
+the untiled result exactly (:mod:`cvptools.engine.tiling`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cvptools._validation import check_shape
+from cvptools.engine import fastconv as fc
+from cvptools.engine import tiling
+from cvptools.layers.pyramid import FeatureNet
+
+__all__ = ["can_run_fast", "fast_features"]
+
+
+def can_run_fast(net: nn.Module) -> bool:
+    """Whether the fast path applies: autograd off, ``net`` a :class:`FeatureNet` in eval mode
+    with its own forward and layers of (3x3 conv, stride 1, padding 1, LeakyReLU) pairs."""
+    if torch.is_grad_enabled() or not isinstance(net, FeatureNet) or net.training:
+        return False
+    if type(net).forward is not FeatureNet.forward or "forward" in vars(net):
+        return False
+    mods = list(net.layers)
+    if not mods or len(mods) % 2:
+        return False
+    return all(
+        isinstance(conv, nn.Conv2d) and isinstance(act, nn.LeakyReLU)
+        and conv.kernel_size == (3, 3) and conv.padding == (1, 1)
+        and conv.stride == (1, 1) and conv.dilation == (1, 1) and conv.groups == 1
+        and conv.padding_mode == "zeros"
+        for conv, act in zip(mods[::2], mods[1::2])
+    )
+
+
+def fast_features(
+    net: FeatureNet,
+    images: torch.Tensor,
+    memory_format: torch.memory_format = torch.contiguous_format,
+    tile_pixels: int | None = 2**16,
+    channels_last: bool = True,
+) -> torch.Tensor:
+    """Features of ``net`` (:func:`can_run_fast`) on ``images``.
+
+    Args:
+        net: the feature network.
+        images: ``(N, C, H, W)``.
+        memory_format: layout of the result.
+        tile_pixels: most pixels per conv call (a tile's window including its halo); None
+            runs the whole batch at once.
+        channels_last: compute in ``channels_last`` layout.
+
+    Returns:
+        ``(N, F, H, W)`` in ``memory_format``, in the autocast dtype (else ``images``').
+    """
+    check_shape(images, "images", ("N", "C", "H", "W"))
+    N, _, H, W = images.shape
+    dtype = fc.autocast_dtype(images)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    mods = list(net.layers)
+    params = [
+        (c.weight.to(dtype).contiguous(memory_format=fmt),
+         None if c.bias is None else c.bias.to(dtype), a.negative_slope)
+        for c, a in zip(mods[::2], mods[1::2])
+    ]
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        x = x.to(dtype).contiguous(memory_format=fmt)
+        for w, b, slope in params:
+            x = fc.conv(x, w, b, act="leaky_relu", slope=slope)
+        return x
+
+    if tile_pixels is None or N * H * W <= tile_pixels:
+        return run(images).contiguous(memory_format=memory_format)
+    out = torch.empty(N, params[-1][0].shape[0], H, W, dtype=dtype, device=images.device,
+                      memory_format=memory_format)
+    halo = len(params)  # one pixel per 3x3 conv
+    tile = tiling.plan_tiles(H, W, 1, tile_pixels, halo)
+    if tile is None:  # whole images, as many per call as fit
+        step = max(1, tile_pixels // (H * W))
+        for n in range(0, N, step):
+            out[n:n + step] = run(images[n:n + step])
+        return out
+    for n in range(N):
+        for y0, y1, ys, ye in tiling.windows(H, tile[0], halo):
+            for x0, x1, xs, xe in tiling.windows(W, tile[1], halo):
+                f = run(images[n:n + 1, :, y0:y1, x0:x1])
+                out[n:n + 1, :, ys:ye, xs:xe] = f[..., ys - y0:ye - y0, xs - x0:xe - x0]
+                del f
+    return out

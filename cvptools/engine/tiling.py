@@ -1,0 +1,73 @@
+"""Spatial tiles with a halo for the fast engine's feature network.
+
+Convolutions are local: a tile computed with a halo at least the receptive-field radius of
+the network gives exactly the untiled result in its core (tiles touching the image border see
+the same zero padding).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+__all__ = ["plan_tiles", "windows"]
+
+
+def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int, int, int]]:
+    """Tiles of ``range(n)``: ``(lo, hi, start, end)`` = input window and its exact core.
+
+    Cores ``[start, end)`` of size ``core`` partition ``0 .. n``; the window extends each by
+    ``halo`` (clipped to the image) with ``lo`` and ``hi`` multiples of ``align`` (stride-2
+    stages need even offsets to sample the same grid as the whole image).
+    """
+    out = []
+    for start in range(0, n, core):
+        end = min(start + core, n)
+        lo = max(0, (start - halo) // align * align)
+        hi = min(n, -(-(end + halo) // align) * align)
+        out.append((lo, hi, start, end))
+    return out
+
+
+@functools.lru_cache(maxsize=256)  # pure; called per view and level with the same sizes
+def plan_tiles(
+    height: int, width: int, depth: int, budget: int | None, halo: int, align: int = 1
+) -> tuple[int, int] | None:
+    """Core tile size ``(h, w)`` so each window holds ``<= budget`` voxels (``depth`` deep).
+
+    Among row counts ``ny`` (each with the fewest columns that fit), picks the plan that
+    processes the fewest voxels (cores plus halos).
+
+    Returns:
+        ``(h, w)``, or None when the whole input fits the budget (no tiling) or tiling is
+        disabled (``budget`` None).
+    """
+    if budget is None or depth * height * width <= budget:
+        return None
+
+    def up(v: int) -> int:
+        return -(-v // align) * align
+
+    best, best_cost, last_ch = None, math.inf, None
+    for ny in range(1, height // align + 1):
+        ch = up(-(-height // ny))
+        if ch == last_ch:  # the same plan as the previous ny (only ~2 sqrt(height) differ)
+            continue
+        last_ch = ch
+        wy = min(height, ch + 2 * halo + 2 * align)
+        cw_max = (budget // (depth * wy) - 2 * halo - 2 * align) // align * align
+        if cw_max >= width:
+            cw = width
+        elif cw_max >= align:
+            cw = up(-(-width // -(-width // cw_max)))
+        else:
+            continue
+        ys, xs = windows(height, ch, halo, align), windows(width, cw, halo, align)
+        cost = sum(hi - lo for lo, hi, _, _ in ys) * sum(hi - lo for lo, hi, _, _ in xs)
+        if cost < best_cost:
+            best, best_cost = (ch, cw), cost
+        if ch <= align:
+            break
+    if best is None:  # the budget is below any window: halo-sized cores (memory first)
+        best = (min(height, up(max(halo, 1))), min(width, up(max(halo, 1))))
+    return best

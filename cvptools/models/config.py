@@ -1,0 +1,139 @@
+"""Configuration of :class:`~cvptools.models.CVPMVSNet`."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from cvptools.engine import ENGINES
+from cvptools.geometry.sampling import plan_pyramid
+from cvptools.layers.pyramid import DEFAULT_FEATURE_CHANNELS
+from cvptools.models.legacy import LegacyOptions
+
+__all__ = [
+    "CVPConfig", "PRECISIONS", "NORM_STATS", "BF16_FLOAT32_LEVELS", "UPSAMPLINGS",
+    "legacy_config",
+]
+
+#: Accepted values of :attr:`CVPConfig.precision`.
+PRECISIONS = ("fp32", "bf16")
+
+#: Coarsest pyramid levels kept in float32 when ``precision="bf16"`` (see CVPConfig).
+BF16_FLOAT32_LEVELS = 2
+#: Accepted values of :attr:`CVPConfig.upsampling`.
+UPSAMPLINGS = ("bicubic", "select")
+#: Accepted values of :attr:`CVPConfig.norm_stats`.
+NORM_STATS = ("running", "volume")
+
+
+@dataclass
+class CVPConfig:
+    """Configuration of :class:`CVPMVSNet`.
+
+    Attributes:
+        levels: pyramid levels ``L + 1`` including the input, or ``"auto"`` to choose per
+            input with :func:`cvptools.geometry.plan_pyramid` (coarsest near 80x64).
+        coarse_planes: fronto-parallel planes ``M`` at the coarsest level (48 for training,
+            96 for evaluation as in the paper); even.
+        residual_hypotheses: per-pixel hypotheses at finer levels (8); even.
+        pixel_radius: residual search radius along the epipolar line, source px (2).
+        range_reduction: how source views combine into the search range (``"mean"``,
+            ``"min"``, ``"max"``).
+        feature_channels: output channels of the 9 feature convs (last = feature dim ``F``).
+        confidence_window: hypotheses summed for the confidence (4).
+        precision: ``"fp32"`` or ``"bf16"`` (autocast of the convolutions; warping, variance,
+            soft-argmax and geometry stay in float32). In bf16 the coarsest
+            :data:`BF16_FLOAT32_LEVELS` levels (at most ``levels - 1``) still run in float32:
+            the coarse plane sweep decides which match a pixel refines, and bf16 rounding of
+            its features flips ambiguous matches; they are ~8% of the convolution work.
+        norm_stats: statistics the regulariser's BatchNorm uses in eval mode: ``"running"``
+            (the stored running averages, standard and as released) or ``"volume"`` (each
+            cost volume's own statistics, per sample, running averages left untouched). The
+            one regulariser serves plane-sweep and residual levels, whose cost volumes have
+            different statistics, so a single running average fits neither well until
+            training has converged; ``"volume"`` normalises every level as in training.
+        upsampling: how a finer level gets its starting depth: ``"bicubic"`` (the paper) or
+            ``"select"``: bicubic, then at coarse depth discontinuities the best-matching of
+            the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
+            scored on the 2 best-matching source views), against the foreground fattening at
+            object boundaries that no residual search can undo. ``"select"`` keeps a level's
+            features of all views at once (memory grows with V by ``V F H W`` floats); its
+            measured effect and cost are in ``cvptools/weights/README.md``.
+        propagation_passes: with ``"select"``, passes of the same selection run at each
+            refined level on that level's own depth estimate (factor 1, radius 2), each moving
+            a blurred boundary up to 2 px towards the better match (3). The level's output
+            depth is the propagated one; its confidence is that of the soft-argmax. 0: none.
+        legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
+            reproducing the released implementation's numerics (``True`` = all switches,
+            a dict as written by :meth:`to_dict` is accepted).
+        engine: how the convolution stacks run (:func:`cvptools.engine.resolve_engine`):
+            ``"auto"`` (the fast inference paths on CPU where their oneDNN ops work, the
+            modules' own forwards elsewhere), ``"plain"`` (always the modules' own forwards)
+            or ``"fast"`` (the fast CPU paths, an error elsewhere). Training and anything
+            with autograd on always runs the plain modules; results agree to float rounding.
+    """
+
+    levels: int | str = "auto"
+    coarse_planes: int = 96
+    residual_hypotheses: int = 8
+    pixel_radius: float = 2.0
+    range_reduction: str = "mean"
+    feature_channels: tuple[int, ...] = DEFAULT_FEATURE_CHANNELS
+    confidence_window: int = 4
+    precision: str = "fp32"
+    norm_stats: str = "running"
+    upsampling: str = "bicubic"
+    propagation_passes: int = 3
+    legacy: LegacyOptions | None = None
+    engine: str = "auto"
+
+    def __post_init__(self) -> None:
+        self.legacy = LegacyOptions.coerce(self.legacy)
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.levels != "auto" and (not isinstance(self.levels, int) or self.levels < 1):
+            raise ValueError(f"levels must be 'auto' or an int >= 1, got {self.levels!r}")
+        for name in ("coarse_planes", "residual_hypotheses"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 2 or v % 2:
+                raise ValueError(f"{name} must be an even int >= 2, got {v!r}")
+        if not self.pixel_radius > 0:
+            raise ValueError(f"pixel_radius must be > 0, got {self.pixel_radius}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.upsampling not in UPSAMPLINGS:
+            raise ValueError(f"upsampling must be one of {UPSAMPLINGS}, got {self.upsampling!r}")
+        if type(self.propagation_passes) is not int or self.propagation_passes < 0:
+            raise ValueError(
+                f"propagation_passes must be an int >= 0, got {self.propagation_passes!r}"
+            )
+        if self.norm_stats not in NORM_STATS:
+            raise ValueError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")
+        self.feature_channels = tuple(int(c) for c in self.feature_channels)
+
+    def to_dict(self) -> dict:
+        """Plain-dict form (JSON-serialisable)."""
+        d = dataclasses.asdict(self)
+        d["feature_channels"] = list(self.feature_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CVPConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown CVPConfig keys: {unknown}")
+        return cls(**d)
+
+    def resolve_levels(self, height: int, width: int) -> int:
+        """The level count for an input of ``height x width``."""
+        return plan_pyramid(height, width) if self.levels == "auto" else int(self.levels)
+
+
+def legacy_config(**overrides) -> CVPConfig:
+    """A :class:`CVPConfig` for released weights: 48 coarse planes, 8 residual hypotheses,
+    every legacy switch on; keyword arguments override fields."""
+    base = {"coarse_planes": 48, "residual_hypotheses": 8, "legacy": LegacyOptions.all()}
+    base.update(overrides)
+    return CVPConfig(**base)

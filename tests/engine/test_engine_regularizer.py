@@ -1,0 +1,248 @@
+"""The fast engine's regulariser paths (folded, row-streamed, per-volume statistics) compute
+what the plain module computes."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from engine_nets import plain, regularizer
+
+import cvptools.engine.regularizer as reg
+from cvptools.engine import FastEngine, PlainEngine
+from cvptools.engine import fastconv as fc
+from cvptools.layers import CostRegularization3D, FeatureNet
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_regularizer_fast_path_matches_plain(channels_last):
+    net = regularizer()
+    engine = FastEngine(channels_last=channels_last)
+    x = torch.randn(2, 16, 6, 20, 24)
+    want = plain(net, x)
+    with torch.no_grad():
+        assert engine.takes_fast_path(net)
+        got = engine.regularize(net, x)
+    assert got.shape == want.shape == (2, 6, 20, 24)
+    scale = float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * scale)
+
+
+def test_regularizer_fast_path_is_as_accurate_as_plain():
+    """Against a float64 truth, the fused path's float32 error matches the plain path's."""
+    net = regularizer(4)
+    x = torch.randn(1, 16, 8, 24, 28)
+    truth = plain(regularizer(4, torch.float64), x.double())
+    plain32 = plain(net, x).double()
+    with torch.no_grad():
+        fast = FastEngine().regularize(net, x).double()
+    scale = float(truth.abs().max())
+    err_plain = float((plain32 - truth).abs().max()) / scale
+    err_fast = float((fast - truth).abs().max()) / scale
+    assert err_fast < max(2 * err_plain, 1e-6), (err_fast, err_plain)
+
+
+@pytest.mark.parametrize("shape", [(1, 4, 2, 6), (1, 4, 6, 10), (2, 6, 22, 14), (1, 8, 74, 20)])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_regularizer_row_streaming_equals_the_plain_network(shape, channels_last):
+    """Streamed in chunks of 2 .. H rows (the last one shorter, or the whole volume in one),
+    the float64 logits equal the plain modules' to rounding: the kept rows, the encoder's
+    recomputed overlap, the zero rows at the volume's ends and the skip queues are exact."""
+    net = regularizer(1, torch.float64)
+    B, M, H, W = shape
+    x = torch.randn(B, 16, M, H, W, dtype=torch.float64)
+    want = plain(net, x)
+    fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+    p = reg.folded_params(net, torch.float64, fmt)
+    scale = float(want.abs().max())
+    with torch.no_grad():
+        for rows in sorted({2, 4, 6, 8, 16, H}):
+            got = reg.regularize_streamed(net, p, x, rows, torch.float64, fmt)
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
+
+
+def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
+    """The engine's knob: ``chunk_bytes`` picks streaming and its rows per chunk (even, with
+    the 6-row overlap), and float32 streaming matches the plain path."""
+    net = regularizer(1)
+    x = torch.randn(1, 16, 4, 52, 70)
+    want = plain(net, x)
+    seen = []
+    inner = reg.regularize_streamed
+
+    def spy(net, p, cost, rows, dtype, fmt):
+        seen.append(rows)
+        return inner(net, p, cost, rows, dtype, fmt)
+
+    monkeypatch.setattr(reg, "regularize_streamed", spy)
+    row = 4 * 70 * 16 * 4  # bytes of one row: M W, 16 float32 channels
+    with torch.no_grad():
+        whole = FastEngine(chunk_bytes=None).regularize(net, x)
+        # 17 rows: 11 after the overlap, rounded down to 10
+        streamed = FastEngine(chunk_bytes=17 * row).regularize(net, x)
+        FastEngine(chunk_bytes=52 * row).regularize(net, x)  # the whole volume fits
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            # bf16: half the bytes a row, 22 rows after the overlap
+            FastEngine(chunk_bytes=17 * row).regularize(net, x)
+    assert seen == [10, 28]
+    scale = float(want.abs().max())
+    torch.testing.assert_close(whole, want, rtol=0, atol=1e-5 * scale)
+    torch.testing.assert_close(streamed, want, rtol=0, atol=1e-5 * scale)
+
+
+def test_regularizer_streaming_keeps_buffers_within_chunk_bytes():
+    """With the default budget a chunk's largest buffer (16 float32 channels at full
+    resolution, the overlap included) stays within ``chunk_bytes``."""
+    engine = FastEngine()
+    net = CostRegularization3D()
+    for M, H, W in [(8, 480, 640), (8, 1184, 1600), (8, 240, 320), (48, 148, 200)]:
+        rows = reg.stream_rows(net, (1, 16, M, H, W), torch.float32, engine.chunk_bytes)
+        assert rows is not None and rows >= 2 and rows % 2 == 0
+        assert (rows + 6) * M * W * 16 * 4 <= engine.chunk_bytes
+    assert reg.stream_rows(net, (1, 16, 48, 60, 80), torch.float32, engine.chunk_bytes) is None
+
+
+def test_regularizer_bf16_fast_path_close_to_plain_bf16():
+    net = regularizer(3)
+    x = torch.randn(1, 16, 4, 16, 20)
+    fp32 = plain(net, x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        bf = plain(net, x)
+        with torch.no_grad():
+            fast = FastEngine().regularize(net, x)
+    assert fast.dtype == bf.dtype == torch.bfloat16
+    scale = float(fp32.abs().max())
+    # bf16 keeps 8 bits: both within a few 1e-3 of fp32, and of each other.
+    assert float((fast.float() - fp32).abs().max()) < 2e-2 * scale
+    assert float((bf.float() - fp32).abs().max()) < 2e-2 * scale
+
+
+def test_plain_path_whenever_autograd_or_training_is_on():
+    net = regularizer()
+    engine = FastEngine()
+    assert not engine.takes_fast_path(net)  # grad mode is on here
+    x = torch.randn(1, 16, 4, 8, 8, requires_grad=True)
+    out = engine.regularize(net, x)
+    assert out.requires_grad  # the plain module ran, with autograd
+    with torch.no_grad():
+        assert engine.takes_fast_path(net)
+        assert not PlainEngine().takes_fast_path(net)
+        net.train()
+        assert not engine.takes_fast_path(net)
+        net.eval()
+        net.conv2[1].train()  # one BatchNorm in training mode: no folding
+        assert not engine.takes_fast_path(net)
+        assert engine.takes_fast_path(net, volume_stats=True) is False
+        net.conv2[1].eval()
+        net.forward = lambda c: c[:, 0]  # an instance forward: the module's own
+        assert not engine.takes_fast_path(net)
+        del net.forward
+        assert engine.takes_fast_path(net)
+    fnet = FeatureNet().eval()
+    with torch.no_grad():
+        assert engine.takes_fast_path(fnet)
+    assert not engine.takes_fast_path(fnet)
+
+
+def test_other_structures_run_the_plain_module():
+    """A subclass with its own forward, or a block of another shape, is not the structure
+    the fast paths implement: the engine calls the module."""
+
+    class Doubled(CostRegularization3D):
+        def forward(self, cost):
+            return 2 * super().forward(cost)
+
+    net = regularizer(2)
+    doubled = Doubled().eval()
+    doubled.load_state_dict(net.state_dict())
+    x = torch.randn(1, 16, 4, 8, 8)
+    with torch.no_grad():
+        assert not FastEngine().takes_fast_path(doubled)
+        torch.testing.assert_close(FastEngine().regularize(doubled, x), 2 * net(x))
+        other = copy.deepcopy(net)
+        other.conv2[0].padding = (2, 2, 2)
+        other.conv2[0].dilation = (2, 2, 2)
+        assert not FastEngine().takes_fast_path(other)
+        torch.testing.assert_close(FastEngine().regularize(other, x), other(x))
+
+
+def test_fast_paths_fall_back_without_onednn(monkeypatch):
+    """With ``torch.backends.mkldnn.enabled`` off the fast paths use torch.nn.functional."""
+    net = regularizer(5)
+    fnet = FeatureNet(channels=(8, 8)).eval()
+    x, img = torch.randn(1, 16, 4, 12, 16), torch.rand(2, 3, 12, 16)
+    want, want_f = plain(net, x), plain(fnet, img)
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
+    assert not fc.uses_onednn(x)
+    with torch.no_grad():
+        got, got_f = FastEngine().regularize(net, x), FastEngine().features(fnet, img)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    torch.testing.assert_close(got_f, want_f, rtol=0, atol=1e-5 * float(want_f.abs().max()))
+
+
+def _volume_stats_truth(net, x):
+    """Independent truth: float64 copies of the plain modules in training mode, one sample at
+    a time (a training BatchNorm normalises with the batch's own mean and biased variance)."""
+    ref = copy.deepcopy(net).double().train()
+    with torch.no_grad():
+        return torch.cat([ref(c[None].double()) for c in x])
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_volume_stats_fast_path_matches_training_mode_batchnorm(channels_last):
+    net = regularizer(5)
+    engine = FastEngine(channels_last=channels_last)
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 16, 6, 20, 24, generator=g)
+    x[1] = 3 * x[1] + 2  # other statistics: per-sample normalisation must differ from pooled
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    want = _volume_stats_truth(net, x)
+    with torch.no_grad():
+        assert engine.takes_fast_path(net, volume_stats=True)
+        got = engine.regularize(net, x, volume_stats=True)
+        slow = PlainEngine().regularize(net, x, volume_stats=True)
+        running = engine.regularize(net, x)
+    scale = float(want.abs().max())
+    assert got.shape == (2, 6, 20, 24) and got.dtype == torch.float32
+    torch.testing.assert_close(got.double(), want, rtol=0, atol=2e-5 * scale)
+    torch.testing.assert_close(slow.double(), want, rtol=0, atol=2e-5 * scale)
+    assert float((running.double() - want).abs().max()) > 1e-2 * scale  # the modes differ
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # running stats untouched
+    assert not any(m.training for m in net.modules())
+    assert {m.momentum for m in net.modules() if isinstance(m, torch.nn.BatchNorm3d)} == {0.1}
+
+
+def test_volume_stats_bf16_close_to_float32():
+    net = regularizer(6)
+    x = torch.randn(1, 16, 6, 20, 24, generator=torch.Generator().manual_seed(6))
+    engine = FastEngine()
+    with torch.no_grad():
+        want = engine.regularize(net, x, volume_stats=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = engine.regularize(net, x, volume_stats=True)
+    assert got.dtype == torch.bfloat16
+    scale = float(want.abs().max())
+    err = (got.float() - want).abs()
+    assert float(err.max()) < 0.05 * scale and float(err.mean()) < 0.01 * scale
+
+
+@pytest.mark.parametrize("volume_stats", [True, False])
+def test_fast_paths_refuse_odd_sizes(volume_stats):
+    with torch.no_grad(), pytest.raises(ValueError, match="even"):
+        FastEngine().regularize(regularizer(), torch.zeros(1, 16, 5, 8, 8), volume_stats)
+
+
+@pytest.mark.parametrize("fmt", [torch.channels_last_3d, torch.contiguous_format])
+def test_channel_stats_match_float64_var_mean(fmt, monkeypatch):
+    monkeypatch.setattr(reg, "STATS_BLOCK", 1000)  # several blocks, the last one short
+    g = torch.Generator().manual_seed(7)
+    y = torch.rand(1, 5, 4, 30, 41, generator=g)
+    y[:, 2] = 100 + 0.01 * y[:, 2]  # mean 10^4 spreads: naive E[x^2] - E[x]^2 would cancel
+    y = y.contiguous(memory_format=fmt)
+    var_t, mean_t = torch.var_mean(y.double(), dim=(0, 2, 3, 4), correction=0)
+    mean, var = reg.channel_stats(y)
+    assert mean.dtype == var.dtype == torch.float32
+    torch.testing.assert_close(mean.double(), mean_t, rtol=1e-6, atol=0)
+    torch.testing.assert_close(var.double(), var_t, rtol=1e-4, atol=0)
