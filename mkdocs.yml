@@ -72,6 +72,7 @@ nav:
   - Home: index.md
   - Concepts: concepts.md
   - Design notes: design.md
+  - For kornia users: kornia.md
   - Tutorials:
       - tutorials/index.md
       - 1. Depth sampling vs resolution: tutorials/01_depth_sampling.md

@@ -2,8 +2,10 @@
 
 Each subcommand lives in ``cvptools/commands/<name>.py`` and defines ``register(subparsers)``
 which adds its parser and sets ``func`` (called with the parsed namespace, returns an exit
-code). User errors (``CLIError``, ``ValueError``, ``FileNotFoundError``) print one line on
-stderr and exit with status 2; nothing else is caught, so real bugs keep their traceback.
+code). User errors (``CLIError``, ``ValueError``) and errors of the environment (every
+``OSError``: a missing or unreadable file, a folder where a file belongs, a full disk) print
+one line on stderr and exit with status 2; nothing else is caught, so real bugs keep their
+traceback.
 
 The library names its own arguments in its messages (``crop must be one of ...``,
 ``legacy=True needs weights= ...``); a command wraps its library calls in
@@ -14,13 +16,16 @@ The library names its own arguments in its messages (``crop must be one of ...``
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import re
 import sys
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 
-__all__ = ["main", "build_parser", "CLIError", "COMMANDS", "flag_errors", "name_flags"]
+__all__ = ["main", "build_parser", "CLIError", "COMMANDS", "flag_errors", "name_flags",
+           "check_output_file", "describe_error"]
 
 #: Subcommand modules under ``cvptools.commands``, in the order ``--help`` lists them.
 COMMANDS = (
@@ -86,6 +91,39 @@ def flag_errors(flags: Mapping[str, str]) -> Iterator[None]:
         raise CLIError(new) from None
 
 
+def check_output_file(path: str | os.PathLike | None, flag: str) -> None:
+    """Refuse, before any work, an output file that is an existing folder.
+
+    Args:
+        path: the value of ``flag`` (None: not given, nothing to check).
+        flag: the command-line flag, named in the message.
+
+    Raises:
+        CLIError: ``path`` is a folder.
+    """
+    if path is not None and os.path.isdir(path):
+        raise CLIError(f"{flag} {path}: is a folder; give a file name")
+
+
+def describe_error(exc: BaseException) -> str:
+    """The one line the CLI prints for a user or environment error.
+
+    An ``OSError`` names its file and says what happened (``PATH: No space left on device
+    (the disk is full)``); other errors give their message.
+    """
+    if isinstance(exc, OSError) and exc.strerror:
+        text = exc.strerror
+        if exc.filename is not None and str(exc.filename) not in text:
+            text = f"{exc.filename}: {text}"
+            if exc.filename2 is not None:
+                text += f" (-> {exc.filename2})"
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT) and "disk is full" not in text:
+            text += " (the disk is full)"
+        return text
+    text = str(exc) or type(exc).__name__
+    return " ".join(text.splitlines())  # one line
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every available subcommand registered."""
     parser = argparse.ArgumentParser(
@@ -119,8 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     tune_cpu_allocator()  # fewer page faults, bounded resident memory (see runtime)
     try:
         return int(args.func(args) or 0)
-    except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
-        print(f"cvptools {args.command}: error: {exc}", file=sys.stderr)
+    except (CLIError, ValueError, OSError) as exc:
+        print(f"cvptools {args.command}: error: {describe_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"cvptools {args.command}: interrupted", file=sys.stderr)

@@ -288,3 +288,88 @@ display(fig)
 # Swapping pieces is the point of the layer package: replace `SmallFeatures` with any module
 # mapping (N, 3, H, W) to (N, F, H, W), use a different regulariser, or pass them to the
 # full model: `CVPMVSNet(config, feature_net=SmallFeatures(), regularizer=...)`.
+
+# %% [markdown]
+# ## 5. Coming from kornia
+#
+# Every `cvptools.geometry` function that takes cameras also takes kornia's
+# `PinholeCamera` (`Camera.from_kornia` / `Camera.to_kornia` convert exactly; both
+# libraries put pixel centres at integers and use world-to-camera extrinsics). The layers
+# take `Camera` objects with a `(B, N)` source batch, so kornia cameras are converted once at
+# the boundary. Two conventions differ (see the [kornia page](../kornia.md)):
+# `PinholeCamera.scale` moves the principal point as `cx' = s cx` (kornia issue 4263),
+# `Camera.scale` as `s (cx + 0.5) - 0.5`; and `warp_frame_depth` takes one `K` for both
+# frames (kornia issue 642), while `warp_to_reference` uses each camera's own.
+
+# %%
+from kornia.geometry.camera import PinholeCamera
+from kornia.geometry.depth import warp_frame_depth
+
+from cvptools.geometry import project_reference_rays, residual_search_range, warp_to_reference
+
+s, ids = test_scene, [0, 4, 1]  # view 0 and its two best source views
+one = torch.ones(1, dtype=torch.float64)
+
+
+def kornia_camera(i, K=None):
+    K4 = torch.eye(4, dtype=torch.float64)[None].clone()
+    K4[0, :3, :3] = s.intrinsics[i] if K is None else K
+    return PinholeCamera(K4, s.extrinsics[i][None], H_ * one, W_ * one)
+
+
+k_ref, k_srcs = kornia_camera(ids[0]), [kornia_camera(i) for i in ids[1:]]
+cx_kornia = float(k_ref.scale(torch.tensor(0.5)).cx)
+cx_ours = float(Camera.from_kornia(k_ref).scale(0.5).intrinsics[0, 0, 2])
+print(f"half resolution cx: kornia scale {cx_kornia:.3f}, Camera.scale {cx_ours:.3f}")
+
+# A plane sweep with the cvptools cost volume on RGB "features", from kornia cameras.
+ref = Camera.from_kornia(k_ref)
+srcs = Camera.stack([Camera.from_kornia(k) for k in k_srcs], dim=1)  # (B, N) = (1, 2)
+images = s.images[ids][None].double()
+planes = torch.linspace(float(s.depth_min[0]), float(s.depth_max[0]), 48,
+                        dtype=torch.float64)[None]
+cost = variance_cost_volume(images[:, 0], images[:, 1:], ref, srcs, planes)
+# No learned features here: average the cost over 7x7 windows, then take the best plane.
+smooth = torch.nn.functional.avg_pool2d(cost.mean(1), 7, stride=1, padding=3,
+                                        count_include_pad=False)
+wta = planes[0][smooth[0].argmin(0)]
+print(f"cost volume {tuple(cost.shape)}; winner-take-all median |error| "
+      f"{float((wta - s.depths[0]).abs().median()):.1f} mm (plane spacing "
+      f"{float(planes[0, 1] - planes[0, 0]):.1f} mm)")
+rng = residual_search_range(s.depths[0][None], k_ref, k_srcs)  # kornia cameras directly
+print(f"±2 px residual range at the true depth: median span {float(rng.span.median()):.1f} mm")
+
+# %% [markdown]
+# The two warps at the true depth. With the source camera given the reference's `K` (the
+# case `warp_frame_depth` models) they agree to float64 rounding. With each camera's own
+# `K` (they differ here by about a pixel), `warp_frame_depth` projects into the source image
+# with the reference's `K` and samples it where the source camera does not see the point;
+# `warp_to_reference` uses the source's `K`.
+
+# %%
+depth = s.depths[0][None, None].double()  # (1, 1, H, W)
+src_img = images[:, 1]
+K_ref = s.intrinsics[ids[0]]
+k_src_sameK = kornia_camera(ids[1], K=K_ref)
+src_T_ref = k_src_sameK.extrinsics @ torch.linalg.inv(k_ref.extrinsics)
+ours_same, valid = warp_to_reference(src_img, k_ref, k_src_sameK, depth)
+theirs = warp_frame_depth(src_img, depth, src_T_ref, K_ref[None])
+m = valid[:, 0].unsqueeze(1).expand_as(theirs)
+print(f"same K: max |cvptools - kornia| on valid pixels = "
+      f"{float((ours_same[:, :, 0] - theirs)[m].abs().max()):.1e}")
+ours, _ = warp_to_reference(src_img, k_ref, k_srcs[0], depth)
+pix_own, _ = project_reference_rays(k_ref, k_srcs[0], depth)  # where the source sees it
+pix_one, _ = project_reference_rays(k_ref, k_src_sameK, depth)  # warp_frame_depth's pixels
+shift = (pix_own - pix_one).norm(dim=-1)
+print(f"own K: warp_frame_depth samples the source {float(shift.mean()):.2f} px "
+      f"(up to {float(shift.max()):.2f} px) away from the point's projection")
+
+fig, axes = plt.subplots(1, 3, figsize=(10, 2.6), layout="constrained")
+for a, img, title in zip(axes, (images[0, 0], ours[0, :, 0], theirs[0]),
+                         ("reference image", "warp_to_reference (own K)",
+                          "warp_frame_depth (one K)")):
+    a.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+    a.set_title(title, fontsize=9)
+    a.set_axis_off()
+plt.show()
+

@@ -80,7 +80,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the evaluation; returns the exit status."""
-    from cvptools.cli import flag_errors
+    from cvptools.cli import check_output_file, flag_errors
     from cvptools.pipeline.evaluate import (
         CloudMetricSettings,
         evaluate_depth_dir,
@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not (args.depth or args.ply or args.dtu_root):
         raise ValueError("nothing to evaluate: give --depth, --ply or --dtu-root (see --help)")
+    check_output_file(args.json, "--json")
     with flag_errors(METRIC_FLAGS):
         settings = CloudMetricSettings(threshold=args.threshold, spacing=args.spacing,
                                        max_dist=args.max_dist, seed=args.seed)

@@ -75,10 +75,11 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the fusion; returns the exit status."""
-    from cvptools.cli import flag_errors
+    from cvptools.cli import check_output_file, flag_errors
     from cvptools.pipeline.fuse import FuseSettings, fuse_depth_maps
     from cvptools.pipeline.infer import resolve_device
 
+    check_output_file(args.out, "--out")
     params = fusion_from_args(args)
     with flag_errors({"device": "--device"}):
         settings = FuseSettings(normals=not args.no_normals,

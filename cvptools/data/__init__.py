@@ -11,7 +11,7 @@ _EXPORTS = {
     # io
     "read_pfm": "io", "write_pfm": "io", "read_cam_txt": "io", "write_cam_txt": "io",
     "read_pair_txt": "io", "write_pair_txt": "io", "CamFile": "io", "read_image": "io",
-    "write_image": "io",
+    "write_image": "io", "MAX_NUM_DEPTH": "io", "MAX_IMAGE_PIXELS": "io",
     # scene and datasets
     "MVSScene": "scene", "SceneView": "scene",
     "SceneDataset": "datasets", "DTUDataset": "datasets", "TanksAndTemplesDataset": "datasets",
@@ -25,7 +25,8 @@ _EXPORTS = {
     "SyntheticScene": "synthetic", "DEMO_SEED": "synthetic", "TRAIN_SEEDS": "synthetic",
     "VAL_SEEDS": "synthetic", "TEST_SEEDS": "synthetic",
     # ply
-    "write_ply_points": "ply", "read_ply_points": "ply",
+    "write_ply_points": "ply", "read_ply_points": "ply", "read_ply": "ply", "write_ply": "ply",
+    "PlyWriter": "ply",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -18,14 +18,13 @@ import os
 import re
 import shutil
 import struct
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cvptools._atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from cvptools._atomic import atomic_path, atomic_write_bytes, atomic_write_text, temp_path
 from cvptools.data.io import (
     DEFAULT_NUM_DEPTH,
     read_image,
@@ -78,42 +77,35 @@ def _distortion_error(camera_id: int, model: str) -> ValueError:
 
 # ---------------------------------------------------------------------------------- rotations
 def qvec_to_rotmat(qvec) -> np.ndarray:
-    """Rotation matrix ``(3, 3)`` of a quaternion ``(qw, qx, qy, qz)`` (normalised first)."""
+    """Rotation matrix ``(3, 3)`` of a quaternion ``(qw, qx, qy, qz)`` (normalised first).
+
+    kornia's ``quaternion_to_rotation_matrix`` (Hamilton, real part first: COLMAP's order),
+    in float64.
+    """
+    import torch
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
     q = np.asarray(qvec, dtype=np.float64)
     norm = np.linalg.norm(q)
     if q.shape != (4,) or not np.isfinite(q).all() or norm < 1e-12:
         raise ValueError(f"qvec must be 4 finite numbers, not all zero, got {qvec!r}")
-    w, x, y, z = q / norm
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return quaternion_to_rotation_matrix(torch.from_numpy(q / norm)).numpy()
 
 
 def rotmat_to_qvec(R) -> np.ndarray:
-    """Unit quaternion ``(qw, qx, qy, qz)`` with ``qw >= 0`` of a rotation matrix ``(3, 3)``."""
+    """Unit quaternion ``(qw, qx, qy, qz)`` with ``qw >= 0`` of a rotation matrix ``(3, 3)``.
+
+    kornia's ``rotation_matrix_to_quaternion`` in float64, renormalised and with the sign
+    fixed to ``qw >= 0`` (kornia leaves the sign open when ``trace(R) <= 0``).
+    """
+    import torch
+    from kornia.geometry.conversions import rotation_matrix_to_quaternion
+
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
         raise ValueError(f"R must have shape (3, 3), got {R.shape}")
-    tr = np.trace(R)
-    # Branch on the largest of w, x, y, z for numerical stability.
-    cands = [tr, R[0, 0], R[1, 1], R[2, 2]]
-    k = int(np.argmax(cands))
-    if k == 0:
-        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 1e-300))
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 1e-300))
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 1e-300))
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
+    q = rotation_matrix_to_quaternion(torch.from_numpy(R.copy())).numpy()
+    q = q / np.linalg.norm(q)
     return -q if q[0] < 0 else q
 
 
@@ -227,25 +219,45 @@ class ColmapModel:
 
 
 # ---------------------------------------------------------------------------------- binary
+_INT32 = (-(2**31), 2**31 - 1)
+_UINT32 = (0, 2**32 - 1)
+_INT64 = (-(2**63), 2**63 - 1)
+
+
 class _Reader:
+    """Little-endian records of a COLMAP ``.bin`` file; errors name the file and byte offset."""
+
     def __init__(self, path: Path) -> None:
         self.path = path
         self.data = path.read_bytes()
         self.pos = 0
 
+    def fail(self, what: str, at: int | None = None) -> ValueError:
+        return ValueError(f"{self.path}: {what} at byte {self.pos if at is None else at}")
+
     def take(self, fmt: str):
         size = struct.calcsize(fmt)
         if self.pos + size > len(self.data):
-            raise ValueError(f"{self.path}: truncated COLMAP binary file at byte {self.pos}")
+            raise self.fail("truncated COLMAP binary file")
         out = struct.unpack_from(fmt, self.data, self.pos)
         self.pos += size
         return out
+
+    def count(self, min_record: int, what: str) -> int:
+        """A record count, checked against the bytes left (``min_record`` bytes each)."""
+        at = self.pos
+        (n,) = self.take("<Q")
+        if n * min_record > len(self.data) - self.pos:
+            raise self.fail(f"truncated COLMAP binary file: {n} {what} announced, "
+                            f"{len(self.data) - self.pos} bytes left", at)
+        return n
 
     def array(self, dtype, count: int) -> np.ndarray:
         dtype = np.dtype(dtype)
         size = dtype.itemsize * count
         if count < 0 or self.pos + size > len(self.data):
-            raise ValueError(f"{self.path}: truncated COLMAP binary file at byte {self.pos}")
+            raise self.fail(f"truncated COLMAP binary file ({count} records of "
+                            f"{dtype.itemsize} bytes announced)")
         out = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.pos).copy()
         self.pos += size
         return out
@@ -253,16 +265,18 @@ class _Reader:
     def cstring(self) -> str:
         end = self.data.find(b"\0", self.pos)
         if end < 0:
-            raise ValueError(f"{self.path}: truncated COLMAP binary file (unterminated name)")
-        s = self.data[self.pos:end].decode("utf-8", errors="replace")
+            raise self.fail("truncated COLMAP binary file (unterminated name)")
+        try:
+            s = self.data[self.pos:end].decode("utf-8")
+        except UnicodeDecodeError:
+            raise self.fail("image name is not UTF-8") from None
         self.pos = end + 1
         return s
 
     def done(self) -> None:
         if self.pos != len(self.data):
-            raise ValueError(
-                f"{self.path}: {len(self.data) - self.pos} unexpected bytes after the last record"
-            )
+            raise self.fail(f"{len(self.data) - self.pos} unexpected bytes after the last "
+                            "record")
 
 
 _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
@@ -271,12 +285,15 @@ _TRACK = np.dtype([("image_id", "<i4"), ("idx", "<i4")])
 
 def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
     r = _Reader(path)
-    (n,) = r.take("<Q")
+    n = r.count(struct.calcsize("<iiQQ"), "cameras")
     cams = {}
     for _ in range(n):
+        at = r.pos
         cid, mid, w, h = r.take("<iiQQ")
         if mid not in _MODEL_BY_ID:
-            raise ValueError(f"{path}: camera {cid} has unknown model id {mid}")
+            raise r.fail(f"camera {cid} has unknown model id {mid}", at)
+        if cid in cams:
+            raise r.fail(f"camera {cid} appears twice", at)
         name, k = _MODEL_BY_ID[mid]
         cams[cid] = ColmapCamera(cid, name, int(w), int(h), r.array("<f8", k))
     r.done()
@@ -285,10 +302,13 @@ def _read_cameras_bin(path: Path) -> dict[int, ColmapCamera]:
 
 def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
     r = _Reader(path)
-    (n,) = r.take("<Q")
+    n = r.count(struct.calcsize("<idddddddi") + 1 + 8, "images")
     images = {}
     for _ in range(n):
+        at = r.pos
         iid, qw, qx, qy, qz, tx, ty, tz, cid = r.take("<idddddddi")
+        if iid in images:
+            raise r.fail(f"image {iid} appears twice", at)
         name = r.cstring()
         (m,) = r.take("<Q")
         pts = r.array(_POINT2D, m)
@@ -302,10 +322,13 @@ def _read_images_bin(path: Path) -> dict[int, ColmapImage]:
 
 def _read_points3D_bin(path: Path) -> dict[int, ColmapPoint3D]:
     r = _Reader(path)
-    (n,) = r.take("<Q")
+    n = r.count(struct.calcsize("<QdddBBBdQ"), "points")
     points = {}
     for _ in range(n):
+        at = r.pos
         pid, x, y, z, cr, cg, cb, err, L = r.take("<QdddBBBdQ")
+        if pid in points:
+            raise r.fail(f"point {pid} appears twice", at)
         track = r.array(_TRACK, L)
         points[pid] = ColmapPoint3D(
             int(pid), np.array([x, y, z]), np.array([cr, cg, cb], dtype=np.uint8), float(err),
@@ -362,8 +385,8 @@ def _write_binary(path: Path, model: ColmapModel) -> None:
 def _data_lines(path: Path, keep_blank: bool = False) -> list[tuple[int, str]]:
     try:
         text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a text file") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a UTF-8 text file (byte {exc.start})") from None
     out = []
     for i, line in enumerate(text.splitlines()):
         s = line.strip()
@@ -374,11 +397,18 @@ def _data_lines(path: Path, keep_blank: bool = False) -> list[tuple[int, str]]:
     return out
 
 
-def _nums(tokens: list[str], where: str, kind=float) -> list:
+def _nums(tokens: list[str], where: str, kind=float, lo: int | None = None,
+          hi: int | None = None, what: str = "value") -> list:
+    """``tokens`` as numbers; integers must lie in ``[lo, hi]`` (``ValueError`` naming
+    ``where``)."""
     try:
-        return [kind(t) for t in tokens]
+        vals = [kind(t) for t in tokens]
     except ValueError:
-        raise ValueError(f"{where}: non-numeric value in {' '.join(tokens)[:60]!r}") from None
+        raise ValueError(f"{where}: non-numeric {what} in {' '.join(tokens)[:60]!r}") from None
+    for t, v in zip(tokens, vals):
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise ValueError(f"{where}: {what} {t[:30]} out of range [{lo}, {hi}]")
+    return vals
 
 
 def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
@@ -390,12 +420,16 @@ def _read_cameras_txt(path: Path) -> dict[int, ColmapCamera]:
             raise ValueError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...'")
         model = t[1].upper()
         if model not in CAMERA_MODELS:
-            raise ValueError(f"{where}: unknown camera model {t[1]!r}")
-        cid, w, h = _nums([t[0], t[2], t[3]], where, int)
+            raise ValueError(f"{where}: unknown camera model {t[1][:30]!r}")
+        (cid,) = _nums([t[0]], where, int, *_UINT32, what="camera id")
+        w, h = _nums([t[2], t[3]], where, int, 0, 2**63 - 1, what="image size")
         k = CAMERA_MODELS[model][1]
         if len(t) - 4 != k:
             raise ValueError(f"{where}: {model} needs {k} parameters, found {len(t) - 4}")
-        cams[cid] = ColmapCamera(cid, model, w, h, np.array(_nums(t[4:], where)))
+        if cid in cams:
+            raise ValueError(f"{where}: camera {cid} appears twice")
+        cams[cid] = ColmapCamera(cid, model, w, h, np.array(_nums(t[4:], where,
+                                                                   what="parameter")))
     return cams
 
 
@@ -414,18 +448,23 @@ def _read_images_txt(path: Path) -> dict[int, ColmapImage]:
             raise ValueError(
                 f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'"
             )
-        iid = _nums([t[0]], where, int)[0]
-        q = _nums(t[1:5], where)
-        tv = _nums(t[5:8], where)
-        cid = _nums([t[8]], where, int)[0]
+        (iid,) = _nums([t[0]], where, int, *_UINT32, what="image id")
+        q = _nums(t[1:5], where, what="qvec")
+        tv = _nums(t[5:8], where, what="tvec")
+        (cid,) = _nums([t[8]], where, int, *_UINT32, what="camera id")
         name = " ".join(t[9:])
+        if iid in images:
+            raise ValueError(f"{where}: image {iid} appears twice")
         pts_line, pts = lines[i + 1] if i + 1 < len(lines) else (lineno + 1, "")
         pt = pts.split()
+        pwhere = f"{path}:{pts_line}"
         if len(pt) % 3:
-            raise ValueError(f"{path}:{pts_line}: POINTS2D must be triples 'X Y POINT3D_ID'")
-        vals = np.array(_nums(pt, f"{path}:{pts_line}"), dtype=np.float64).reshape(-1, 3)
-        images[iid] = ColmapImage(iid, np.array(q), np.array(tv), cid, name,
-                                  vals[:, :2].copy(), vals[:, 2].astype(np.int64))
+            raise ValueError(f"{pwhere}: POINTS2D must be triples 'X Y POINT3D_ID'")
+        xy = np.array(_nums(pt[0::3] + pt[1::3], pwhere, what="keypoint coordinate"),
+                      dtype=np.float64).reshape(2, -1).T
+        ids = np.array(_nums(pt[2::3], pwhere, int, -1, _INT64[1], what="POINT3D_ID"),
+                       dtype=np.int64)
+        images[iid] = ColmapImage(iid, np.array(q), np.array(tv), cid, name, xy.copy(), ids)
         i += 2
     return images
 
@@ -440,11 +479,14 @@ def _read_points3D_txt(path: Path) -> dict[int, ColmapPoint3D]:
                 f"{where}: expected 'POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, "
                 "POINT2D_IDX)'"
             )
-        pid = _nums([t[0]], where, int)[0]
-        xyz = _nums(t[1:4], where)
-        rgb = _nums(t[4:7], where, int)
-        err = _nums([t[7]], where)[0]
-        track = np.array(_nums(t[8:], where, int), dtype=np.int64).reshape(-1, 2)
+        (pid,) = _nums([t[0]], where, int, 0, 2**64 - 1, what="point id")
+        xyz = _nums(t[1:4], where, what="coordinate")
+        rgb = _nums(t[4:7], where, int, 0, 255, what="colour")
+        (err,) = _nums([t[7]], where, what="error")
+        track = np.array(_nums(t[8:], where, int, *_UINT32, what="track entry"),
+                         dtype=np.int64).reshape(-1, 2)
+        if pid in points:
+            raise ValueError(f"{where}: point {pid} appears twice")
         points[pid] = ColmapPoint3D(pid, np.array(xyz), np.array(rgb, dtype=np.uint8), err,
                                     track[:, 0].copy(), track[:, 1].copy())
     return points
@@ -612,12 +654,55 @@ def view_selection_scores(
     return S
 
 
+def _check_image_name(name: str, where) -> str:
+    """The normalised form of a model's image name; ``ValueError`` for a name that leaves
+    the image folder (absolute, a drive, ``..``) or is empty."""
+    parts = re.split(r"[\\/]", name)
+    if (not name.strip() or name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name)
+            or ".." in parts or "\0" in name):
+        raise ValueError(f"{where}: image name {name!r} points outside the image folder "
+                         "(absolute, a drive or '..'); names must be relative paths inside it")
+    key = "/".join(p for p in parts if p not in ("", "."))
+    if not key:
+        raise ValueError(f"{where}: image name {name!r} names no file")
+    return key
+
+
+def _check_camera(cam: ColmapCamera, where) -> None:
+    """``ValueError`` unless ``cam`` is a pinhole camera with a usable ``K``."""
+    if cam.model not in _PINHOLE_MODELS:
+        raise _distortion_error(cam.id, cam.model)
+    if not (1 <= cam.width <= 2**31 and 1 <= cam.height <= 2**31):
+        raise ValueError(f"{where}: camera {cam.id}: image size {cam.width}x{cam.height} must "
+                         "be positive")
+    p = np.asarray(cam.params, dtype=np.float64)
+    K = cam.intrinsics()
+    if not np.isfinite(p).all():
+        raise ValueError(f"{where}: camera {cam.id}: parameters {p.tolist()} must be finite")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"{where}: camera {cam.id}: focal lengths fx={K[0, 0]:g}, "
+                         f"fy={K[1, 1]:g} must be > 0")
+
+
+def _check_pose(im: ColmapImage, where) -> None:
+    """``ValueError`` naming the image unless its ``qvec`` and ``tvec`` are usable."""
+    t = np.asarray(im.tvec, dtype=np.float64)
+    if t.shape != (3,) or not np.isfinite(t).all():
+        raise ValueError(f"{where}: image {im.name}: tvec {t.tolist()} must be 3 finite numbers")
+    try:
+        R = im.rotation
+    except ValueError as exc:
+        raise ValueError(f"{where}: image {im.name}: {exc}") from None
+    if not np.isfinite(-R.T @ t).all():
+        raise ValueError(f"{where}: image {im.name}: camera centre is not finite")
+
+
 def _link_or_copy(src: Path, dst: Path, link: str) -> None:
     if link == "copy":
         with atomic_path(dst) as tmp:
             shutil.copyfile(src, tmp)
         return
-    tmp = dst.parent / f".{dst.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = temp_path(dst)
     os.symlink(src.resolve(), tmp)
     try:
         os.replace(tmp, dst)
@@ -688,28 +773,41 @@ def colmap_to_mvsnet(
 
     if link not in ("copy", "symlink"):
         raise ValueError(f"link must be 'copy' or 'symlink', got {link!r}")
-    if int(num_src) < 1:
-        raise ValueError(f"num_src must be >= 1, got {num_src}")
+    if isinstance(num_src, bool) or not isinstance(num_src, (int, np.integer)) or num_src < 1:
+        raise ValueError(f"num_src must be an int >= 1, got {num_src!r}")
+    if (isinstance(num_depth, bool) or not isinstance(num_depth, (int, np.integer))
+            or num_depth < 1):
+        raise ValueError(f"num_depth must be an int >= 1, got {num_depth!r}")
+    num_src, num_depth = int(num_src), int(num_depth)
     lo, hi = (float(p) for p in depth_percentiles)
     if not 0 <= lo < hi <= 100:
         raise ValueError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got "
                          f"{depth_percentiles!r}")
     if not 0 <= relax < 1:
         raise ValueError(f"relax must be in [0, 1), got {relax}")
-    if not (sigma1 > 0 and sigma2 > 0):
-        raise ValueError(f"sigma1 and sigma2 must be > 0, got {sigma1}, {sigma2}")
+    if not (math.isfinite(theta0) and sigma1 > 0 and sigma2 > 0 and math.isfinite(sigma1)
+            and math.isfinite(sigma2)):
+        raise ValueError(f"theta0, sigma1 and sigma2 must be finite, the sigmas > 0, got "
+                         f"{theta0}, {sigma1}, {sigma2}")
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     model = read_colmap_model(sparse_dir)
     if not images_dir.is_dir():
         raise FileNotFoundError(f"{images_dir}: image folder not found")
     if not model.images:
         raise ValueError(f"{sparse_dir}: the COLMAP model has no registered images")
+    seen_names: dict[str, str] = {}
     for im in model.images.values():
+        key = _check_image_name(im.name, sparse_dir)
+        if key in seen_names:
+            raise ValueError(f"{sparse_dir}: images {seen_names[key]!r} and {im.name!r} name "
+                             "the same file; each view needs its own image")
+        seen_names[key] = im.name
         if im.camera_id not in model.cameras:
             raise ValueError(f"{sparse_dir}: image {im.name} uses missing camera {im.camera_id}")
-    for cam in model.cameras.values():
-        if cam.model not in _PINHOLE_MODELS:
-            raise _distortion_error(cam.id, cam.model)
+    for cid in sorted({im.camera_id for im in model.images.values()}):
+        _check_camera(model.cameras[cid], sparse_dir)
+    for im in model.images.values():
+        _check_pose(im, sparse_dir)
 
     order = sorted(model.images.values(), key=lambda im: im.name)
     new_id = {im.id: k for k, im in enumerate(order)}
@@ -757,6 +855,11 @@ def colmap_to_mvsnet(
     if not known:
         raise ValueError(f"{sparse_dir}: no 3D point lies in front of a camera that observes it")
     fallback = (min(r[0] for r in known), max(r[1] for r in known))
+    for v, r in enumerate(ranges):
+        if r is not None and not (math.isfinite(r[0]) and math.isfinite(r[1]) and 0 < r[0] < r[1]
+                                  and math.isfinite((r[1] - r[0]) / num_depth)):
+            raise ValueError(f"{sparse_dir}: image {order[v].name}: its sparse points give the "
+                             f"unusable depth range {r[0]:g}..{r[1]:g}")
     lacking = [order[v].name for v, r in enumerate(ranges) if r is None]
     if lacking:
         warnings.warn(
@@ -788,22 +891,25 @@ def colmap_to_mvsnet(
             if re.fullmatch(r"\d{8}_cam\.txt", p.name) and p.name not in keep_cam:
                 p.unlink()
 
+    # The cameras first: write_cam_txt checks each before writing it, and the checks above
+    # make those pass, so no image is copied for a scene whose cameras cannot be written.
+    for v in range(len(order)):
+        dmin, dmax = ranges[v] if ranges[v] is not None else fallback
+        write_cam_txt(cam_out / f"{v:08d}_cam.txt", Ks[v], Es[v], dmin,
+                      (dmax - dmin) / num_depth, num_depth, dmax)
     for v in tqdm(range(len(order)), desc="colmap2mvs", unit="view", disable=not progress):
         src, dst = sources[v], img_out / names[v]
         if src.suffix.lower() in IMAGE_EXTENSIONS:
             _link_or_copy(src, dst, link)
         else:
             write_image(dst, read_image(src))
-        dmin, dmax = ranges[v] if ranges[v] is not None else fallback
-        write_cam_txt(cam_out / f"{v:08d}_cam.txt", Ks[v], Es[v], dmin,
-                      (dmax - dmin) / num_depth, num_depth, dmax)
 
     pairs = {}
     for v in range(len(order)):
         cand = [(j, float(scores[v, j])) for j in range(len(order))
                 if j != v and scores[v, j] > 0]
         cand.sort(key=lambda js: (-js[1], js[0]))
-        pairs[v] = cand[: int(num_src)]
+        pairs[v] = cand[:num_src]
     write_pair_txt(out_dir / "pair.txt", pairs)
     atomic_write_text(out_dir / "image_names.txt",
                       "".join(f"{v} {im.name}\n" for v, im in enumerate(order)))

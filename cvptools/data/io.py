@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cvptools._atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from cvptools._validation import check_camera_matrices
 
 __all__ = [
     "CamFile",
@@ -31,11 +32,19 @@ __all__ = [
     "read_image",
     "write_image",
     "DEFAULT_NUM_DEPTH",
+    "MAX_NUM_DEPTH",
+    "MAX_IMAGE_PIXELS",
 ]
 
 #: Depth-plane count assumed when a ``cam.txt`` gives only ``depth_min depth_interval``
 #: (MVSNet practice; the released CVP-MVSNet loader used 256).
 DEFAULT_NUM_DEPTH = 192
+#: Largest depth-plane count a ``cam.txt`` may give (a plane sweep over more is a typo).
+MAX_NUM_DEPTH = 1_000_000
+#: Largest image :func:`read_image` decodes (width x height), checked from the header first.
+MAX_IMAGE_PIXELS = 100_000_000
+#: Longest integer field the text readers convert (Python refuses > 4300 digits anyway).
+_MAX_INT_DIGITS = 18
 
 PathLike = str | os.PathLike
 
@@ -108,21 +117,19 @@ def read_pfm(path: PathLike) -> np.ndarray:
         raise ValueError(
             f"{path}: bad PFM header: magic {magic[:8]!r}, expected b'PF' (colour) or b'Pf' (grey)"
         )
-    try:
-        width, height = int(tokens[1]), int(tokens[2])
-    except ValueError:
+    if not all(re.fullmatch(rb"[+-]?[0-9]{1,%d}" % _MAX_INT_DIGITS, t) for t in tokens[1:3]):
         raise ValueError(
             f"{path}: bad PFM header: size {tokens[1][:16]!r} {tokens[2][:16]!r} is not two "
-            "integers"
-        ) from None
+            "integers (width height)"
+        )
+    width, height = int(tokens[1]), int(tokens[2])
     if width < 1 or height < 1:
-        raise ValueError(f"{path}: bad PFM header: size {width}x{height} must be positive")
-    try:
-        scale = float(tokens[3])
-    except ValueError:
         raise ValueError(
-            f"{path}: bad PFM header: scale {tokens[3][:16]!r} is not a number"
-        ) from None
+            f"{path}: bad PFM header: size {width}x{height} (width x height) must be positive"
+        )
+    if not _FLOAT.match(tokens[3].decode("ascii", "replace")):
+        raise ValueError(f"{path}: bad PFM header: scale {tokens[3][:16]!r} is not a number")
+    scale = float(tokens[3])
     if scale == 0 or not math.isfinite(scale):
         raise ValueError(f"{path}: bad PFM header: scale {scale} must be finite and non-zero")
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
@@ -132,7 +139,7 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if have < need:
         raise ValueError(
             f"{path}: truncated PFM file: {have} bytes of pixel data, expected {need} "
-            f"for {width}x{height}x{channels} float32"
+            f"for {width}x{height} (width x height) x {channels} float32"
         )
     if have == need + 1 and data[pos - 1 : pos + 1] == b"\r\n":
         pos += 1  # a header ended with CRLF (Windows writers)
@@ -190,8 +197,11 @@ class CamFile:
     depth_max: float
 
 
-_FLOAT = re.compile(r"^[+-]?(\d+\.?\d*([eE][+-]?\d+)?|\.\d+([eE][+-]?\d+)?|nan|inf|infinity)$",
-                    re.IGNORECASE)
+# Unambiguous (no nested repetition that backtracks on long fields), ASCII digits only.
+_FLOAT = re.compile(
+    r"[+-]?(?:(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|nan|inf|infinity)\Z",
+    re.IGNORECASE | re.ASCII,
+)
 
 
 def _parse_floats(text: str, where: str, expect: int | None = None) -> list[float]:
@@ -199,7 +209,8 @@ def _parse_floats(text: str, where: str, expect: int | None = None) -> list[floa
     values = []
     for f in fields:
         if not _FLOAT.match(f):
-            raise ValueError(f"{where}: {f!r} is not a number")
+            raise ValueError(f"{where}: {f[:40]!r}{'...' if len(f) > 40 else ''} is not a "
+                             "number")
         values.append(float(f))
     if expect is not None and len(values) != expect:
         raise ValueError(f"{where}: expected {expect} numbers, found {len(values)}")
@@ -237,10 +248,13 @@ def read_cam_txt(
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        ValueError: ``"FILE:LINE: message"`` for a missing line or a non-numeric value;
-            ``"FILE: message"`` for min >= max (saying when they look swapped), a
-            non-positive interval, non-finite numbers, an extrinsic matrix whose last row is
-            not ``(0, 0, 0, 1)`` or a singular ``K``.
+        ValueError: ``"FILE:LINE: message"`` for a missing line, a non-numeric or
+            non-finite value, depth_min >= depth_max (saying when they look swapped), a
+            non-positive interval, a ``num_depth`` outside ``[1, MAX_NUM_DEPTH]``, or a camera
+            :func:`cvptools._validation.check_camera_matrices` refuses (a rotation block that
+            is not orthonormal with det +1, a focal length <= 0, last rows other than
+            ``(0, 0, 0, 1)`` / ``(0, 0, 1)``, a singular ``K``); also for a ``num_depth``
+            argument outside ``[1, MAX_NUM_DEPTH]``.
     """
     path = Path(path)
     _check_exists(path)
@@ -251,8 +265,7 @@ def read_cam_txt(
     if isinstance(depth_max_policy, bool):
         raise ValueError(f"depth_max_policy must be 'auto', 'interval' or a number, got "
                          f"{depth_max_policy!r}")
-    if int(num_depth) < 1:
-        raise ValueError(f"num_depth must be >= 1, got {num_depth}")
+    _check_num_depth(num_depth, "num_depth")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -274,6 +287,7 @@ def read_cam_txt(
     if s.lower() != "extrinsic":
         raise ValueError(f"{path}:{lineno}: expected 'extrinsic', found {s[:40]!r}")
     rows = []
+    ext_line = lines[cursor][0] if cursor < len(lines) else n_total + 1
     for r in range(4):
         lineno, s = take(f"extrinsic row {r + 1} of 4")
         if s.lower() == "intrinsic":
@@ -284,6 +298,7 @@ def read_cam_txt(
     if s.lower() != "intrinsic":
         raise ValueError(f"{path}:{lineno}: expected 'intrinsic', found {s[:40]!r}")
     rows = []
+    int_line = lines[cursor][0] if cursor < len(lines) else n_total + 1
     for r in range(3):
         lineno, s = take(f"intrinsic row {r + 1} of 3")
         rows.append(_parse_floats(s, f"{path}:{lineno}", 3))
@@ -297,28 +312,21 @@ def read_cam_txt(
             f"[depth_max]]', found {len(values)}"
         )
 
-    if not np.isfinite(extrinsics).all():
-        raise ValueError(f"{path}: extrinsic matrix has non-finite entries")
-    if not np.isfinite(intrinsics).all():
-        raise ValueError(f"{path}: intrinsic matrix has non-finite entries")
-    if not np.allclose(extrinsics[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(
-            f"{path}: extrinsic last row must be (0, 0, 0, 1), got {extrinsics[3].tolist()}"
-        )
-    if not np.allclose(intrinsics[2], [0, 0, 1], atol=1e-6):
-        raise ValueError(
-            f"{path}: intrinsic last row must be (0, 0, 1), got {intrinsics[2].tolist()}"
-        )
-    if abs(np.linalg.det(intrinsics)) < 1e-12 or intrinsics[0, 0] == 0 or intrinsics[1, 1] == 0:
-        raise ValueError(f"{path}: intrinsic matrix is singular (zero focal length?)")
+    check_camera_matrices(
+        intrinsics, extrinsics, f"{path}:",
+        names=(f"{int_line}: intrinsic matrix", f"{ext_line}: extrinsic matrix"),
+    )
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"{where}: depth values must be finite, got {values}")
 
     depth_min, depth_interval = values[0], values[1]
     file_num_depth: int | None = None
     if len(values) >= 3:
-        if values[2] != int(values[2]) or values[2] < 1:
-            raise ValueError(f"{where}: num_depth must be a positive integer, got {values[2]:g}")
+        if values[2] != int(values[2]) or not 1 <= values[2] <= MAX_NUM_DEPTH:
+            raise ValueError(
+                f"{where}: num_depth must be an integer in [1, {MAX_NUM_DEPTH}], got "
+                f"{values[2]:g}"
+            )
         file_num_depth = int(values[2])
     file_depth_max = values[3] if len(values) == 4 else None
     planes = file_num_depth if file_num_depth is not None else int(num_depth)
@@ -359,6 +367,16 @@ def read_cam_txt(
     )
 
 
+def _check_num_depth(value: object, name: str) -> None:
+    """``ValueError`` unless ``value`` is an integer in ``[1, MAX_NUM_DEPTH]``."""
+    try:
+        ok = float(value) == int(value) and 1 <= int(value) <= MAX_NUM_DEPTH
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if isinstance(value, bool) or not ok:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_NUM_DEPTH}], got {value!r}")
+
+
 def _fmt(x: float) -> str:
     """Shortest text that reads back to the same float64."""
     x = float(x)
@@ -387,11 +405,15 @@ def write_cam_txt(
         extrinsics: ``(4, 4)`` world-to-camera (numpy or torch); ``(3, 4)`` is completed.
         depth_min: nearest depth (> 0).
         depth_interval: plane spacing (> 0).
-        num_depth: optional plane count.
+        num_depth: optional plane count (an integer in ``[1, MAX_NUM_DEPTH]``).
         depth_max: optional farthest depth (> depth_min).
 
     Raises:
-        ValueError: on wrong shapes or invalid depth values.
+        ValueError: before anything is written, for whatever :func:`read_cam_txt` would
+            refuse in the file: wrong shapes, a camera
+            :func:`cvptools._validation.check_camera_matrices` refuses, invalid depth values
+            (including a ``depth_max`` the reader would compute as non-finite or equal to
+            ``depth_min``), a plane count outside ``[1, MAX_NUM_DEPTH]``.
     """
     K = _to_numpy(intrinsics, "intrinsics").astype(np.float64)
     E = _to_numpy(extrinsics, "extrinsics").astype(np.float64)
@@ -401,8 +423,7 @@ def write_cam_txt(
         E = np.vstack([E, [0.0, 0.0, 0.0, 1.0]])
     if E.shape != (4, 4):
         raise ValueError(f"extrinsics must have shape (4, 4), got {E.shape}")
-    if not (np.isfinite(K).all() and np.isfinite(E).all()):
-        raise ValueError("intrinsics and extrinsics must be finite")
+    check_camera_matrices(K, E)
     depth_min, depth_interval = float(depth_min), float(depth_interval)
     if not (math.isfinite(depth_min) and depth_min > 0):
         raise ValueError(f"depth_min must be finite and > 0, got {depth_min}")
@@ -415,11 +436,23 @@ def write_cam_txt(
             raise ValueError(f"depth_max must be finite and > depth_min {depth_min}, got "
                              f"{depth_max}")
         if num_depth is None:
-            num_depth = max(1, round((depth_max - depth_min) / depth_interval))
+            derived = max(1.0, (depth_max - depth_min) / depth_interval)
+            if not derived <= MAX_NUM_DEPTH:  # also catches an overflow to inf
+                raise ValueError(
+                    f"(depth_max - depth_min) / depth_interval = {derived:g} planes exceeds "
+                    f"{MAX_NUM_DEPTH}: pass num_depth or a larger depth_interval"
+                )
+            num_depth = max(1, round(derived))
     if num_depth is not None:
-        if int(num_depth) != num_depth or int(num_depth) < 1:
-            raise ValueError(f"num_depth must be a positive integer, got {num_depth}")
+        _check_num_depth(num_depth, "num_depth")
         depth.append(str(int(num_depth)))
+    implied = depth_min + depth_interval * (DEFAULT_NUM_DEPTH if num_depth is None
+                                            else int(num_depth))
+    if depth_max is None and not (math.isfinite(implied) and implied > depth_min):
+        raise ValueError(
+            f"depth_min {depth_min:g} + planes * depth_interval {depth_interval:g} = "
+            f"{implied:g} is not a depth range a reader can use: pass depth_max"
+        )
     if depth_max is not None:
         depth.append(_fmt(depth_max))
     lines = ["extrinsic"]
@@ -451,8 +484,9 @@ def read_pair_txt(
     Raises:
         FileNotFoundError: if ``path`` does not exist.
         ValueError: ``"FILE:LINE: message"`` for a wrong count, a non-numeric field, a
-            duplicate reference, an id outside ``[0, V)`` or a source that is not listed as a
-            reference (an absent view), or a view paired with itself.
+            score that is NaN, infinite or negative, a duplicate reference, an id outside
+            ``[0, V)`` or a source that is not listed as a reference (an absent view), or a
+            view paired with itself.
     """
     pairs, _ = _read_pair_lines(path, num_views)
     return pairs
@@ -478,8 +512,11 @@ def _read_pair_lines(
         raise ValueError(f"{path}:1: empty file, expected the view count")
 
     def as_int(tok: str, where: str, what: str) -> int:
-        if not re.fullmatch(r"[+-]?\d+", tok):
-            raise ValueError(f"{where}: {what} {tok!r} is not an integer")
+        if not re.fullmatch(r"[+-]?[0-9]+", tok):
+            raise ValueError(f"{where}: {what} {tok[:40]!r} is not an integer")
+        if len(tok.lstrip("+-")) > _MAX_INT_DIGITS:
+            raise ValueError(f"{where}: {what} {tok[:40]}... has more than {_MAX_INT_DIGITS} "
+                             "digits")
         return int(tok)
 
     lineno, s = lines[0]
@@ -533,8 +570,13 @@ def _read_pair_lines(
         for j in range(n):
             sid = as_int(f[1 + 2 * j], where, "source id")
             if not _FLOAT.match(f[2 + 2 * j]):
-                raise ValueError(f"{where}: score {f[2 + 2 * j]!r} is not a number")
+                raise ValueError(f"{where}: score {f[2 + 2 * j][:40]!r} is not a number")
             score = float(f[2 + 2 * j])
+            if not (math.isfinite(score) and score >= 0):
+                raise ValueError(
+                    f"{where}: score {f[2 + 2 * j][:40]} of source {sid} of view {ref} must be "
+                    "finite and >= 0"
+                )
             if not 0 <= sid < bound:
                 raise ValueError(
                     f"{where}: source id {sid} of view {ref} is outside [0, {bound}) "
@@ -568,7 +610,8 @@ def write_pair_txt(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) ->
             list order, which should be best first).
 
     Raises:
-        ValueError: on negative ids or non-finite scores.
+        ValueError: on negative ids or scores that are non-finite or negative (what
+            :func:`read_pair_txt` refuses), before anything is written.
     """
     out = [str(len(pairs))]
     for ref, srcs in pairs.items():
@@ -580,8 +623,9 @@ def write_pair_txt(path: PathLike, pairs: dict[int, list[tuple[int, float]]]) ->
             if int(sid) != sid or int(sid) < 0:
                 raise ValueError(f"pairs: source id {sid!r} of view {ref} must be a "
                                  "non-negative integer")
-            if not math.isfinite(float(score)):
-                raise ValueError(f"pairs: score {score!r} of pair ({ref}, {sid}) must be finite")
+            if not (math.isfinite(float(score)) and float(score) >= 0):
+                raise ValueError(f"pairs: score {score!r} of pair ({ref}, {sid}) must be finite "
+                                 "and >= 0")
             fields += [str(int(sid)), _fmt(score)]
         out.append(" ".join(fields))
     atomic_write_text(path, "\n".join(out) + "\n")
@@ -602,12 +646,23 @@ def read_image(path: PathLike) -> np.ndarray:
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        ValueError: naming the file when it cannot be decoded.
+        ValueError: naming the file when it cannot be decoded, is empty, or its header
+            announces more than :data:`MAX_IMAGE_PIXELS` pixels (refused before decoding).
     """
     import imageio.v3 as iio
 
     path = Path(path)
     _check_exists(path)
+    try:
+        shape = tuple(int(n) for n in iio.improps(path).shape)
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read image ({type(exc).__name__}: {exc})") from None
+    spatial = shape[:-1] if len(shape) >= 3 and shape[-1] <= 4 else shape
+    if math.prod(spatial) > MAX_IMAGE_PIXELS:
+        size = f"{spatial[-1]}x{spatial[-2]} (width x height)" if len(spatial) >= 2 else spatial
+        raise ValueError(
+            f"{path}: image header announces {size}, more than {MAX_IMAGE_PIXELS} pixels"
+        )
     try:
         img = np.asarray(iio.imread(path))
     except Exception as exc:
@@ -617,7 +672,9 @@ def read_image(path: PathLike) -> np.ndarray:
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3 or img.shape[2] not in (1, 2, 3, 4):
-        raise ValueError(f"{path}: unsupported image shape {img.shape}")
+        raise ValueError(f"{path}: unsupported image shape {img.shape} (height, width, ...)")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ValueError(f"{path}: empty image, {img.shape[1]}x{img.shape[0]} (width x height)")
     if img.shape[2] in (2, 4):  # drop alpha
         img = img[..., :-1]
     if img.shape[2] == 1:

@@ -1,15 +1,28 @@
 """Differentiable multi-view geometry on kornia: cameras, warping, epipolar search ranges.
 
+Every function taking cameras accepts a :class:`Camera` or a kornia ``PinholeCamera``
+(:func:`as_camera`; :meth:`Camera.from_kornia` / :meth:`Camera.to_kornia` convert exactly).
+
 Example:
     >>> from cvptools.geometry import Camera, warp_to_reference, residual_search_range
 """
 
-from cvptools.geometry.camera import DEPTH_EPS, Camera, crop_intrinsics, look_at, scale_intrinsics
+from cvptools.geometry.camera import (
+    DEPTH_EPS,
+    Camera,
+    CameraLike,
+    as_camera,
+    crop_intrinsics,
+    look_at,
+    scale_intrinsics,
+)
 from cvptools.geometry.epipolar import (
     EpipolarGeometry,
     SearchRange,
     depth_at_source_pixel,
     epipolar_geometry,
+    epipolar_lines,
+    fundamental_matrix,
     residual_search_range,
 )
 from cvptools.geometry.sampling import (
@@ -41,13 +54,17 @@ __all__ = [
     "reference_rays",
     "sample_along_rays",
     "Camera",
+    "CameraLike",
+    "as_camera",
     "look_at",
     "EpipolarGeometry",
     "SearchRange",
     "crop_intrinsics",
     "depth_at_source_pixel",
     "depth_interval_for_pixel_shift",
+    "fundamental_matrix",
     "epipolar_geometry",
+    "epipolar_lines",
     "epipolar_segment_length",
     "num_depth_planes",
     "plan_pyramid",

@@ -12,12 +12,21 @@ from collections.abc import Sequence
 
 import torch
 from kornia.geometry import create_meshgrid
+from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import inverse_transformation, transform_points
 
 from cvptools._validation import check_finite, check_shape, check_tensor
 
-__all__ = ["Camera", "scale_intrinsics", "crop_intrinsics", "look_at", "DEPTH_EPS"]
+__all__ = [
+    "Camera",
+    "CameraLike",
+    "as_camera",
+    "scale_intrinsics",
+    "crop_intrinsics",
+    "look_at",
+    "DEPTH_EPS",
+]
 
 #: Points with camera-frame depth at or below this value count as behind the camera.
 DEPTH_EPS = 1e-6
@@ -220,6 +229,85 @@ class Camera:
         return self.rotation[..., 2, :]
 
     # ------------------------------------------------------------------ conversions
+    @classmethod
+    def from_kornia(cls, camera: PinholeCamera) -> Camera:
+        """Cameras of a ``kornia.geometry.camera.PinholeCamera`` (exact, differentiable).
+
+        kornia and cvptools share the conventions that matter here: integer pixel centres,
+        world-to-camera extrinsics with OpenCV axes, depth = camera-frame z. The top-left
+        ``3 x 3`` block of kornia's ``(B, 4, 4)`` intrinsics becomes ``K`` (the block kornia's
+        own projection reads), the extrinsics are taken as they are, and the tensors keep their
+        autograd graph.
+
+        kornia's ``PinholeCamera.scale`` moves the principal point as ``cx' = s cx`` (kornia
+        issue 4263), :meth:`scale` as ``cx' = s (cx + 0.5) - 0.5``: convert first and rescale
+        here, or the two differ by ``(s - 1) / 2`` px.
+
+        Args:
+            camera: kornia cameras with ``(B, 4, 4)`` intrinsics and extrinsics and ``(B,)``
+                ``height`` / ``width`` tensors, all ``B`` entries of one integer image size.
+
+        Returns:
+            Cameras of batch shape ``(B,)``.
+
+        Raises:
+            ValueError: when ``camera`` is not a ``PinholeCamera``, its image sizes differ
+                across the batch or are not positive integers, or its matrices are invalid
+                (see :class:`Camera`).
+
+        Example:
+            >>> cam = Camera.from_kornia(kornia_cam)   # kornia_cam: PinholeCamera, B = 2
+            >>> cam.batch_shape
+            torch.Size([2])
+        """
+        if not isinstance(camera, PinholeCamera):
+            raise ValueError(
+                f"camera must be a kornia PinholeCamera, got {type(camera).__name__}"
+            )
+        size = []
+        for name in ("height", "width"):
+            v = camera.height if name == "height" else camera.width
+            v = torch.as_tensor(v).detach().reshape(-1).double()
+            if v.numel() == 0 or not bool(torch.isfinite(v).all()):
+                raise ValueError(f"camera.{name} must be finite, got {v.tolist()}")
+            if bool((v != v[0]).any()):
+                raise ValueError(
+                    f"camera.{name} differs across the batch ({v.tolist()}): a Camera has one "
+                    "image size"
+                )
+            n = float(v[0])
+            if abs(n - round(n)) > 1e-6 or round(n) < 1:
+                raise ValueError(f"camera.{name} must be a positive integer, got {n}")
+            size.append(round(n))
+        return cls(camera.intrinsics[..., :3, :3], camera.extrinsics, size[0], size[1])
+
+    def to_kornia(self) -> PinholeCamera:
+        """These cameras as a ``kornia.geometry.camera.PinholeCamera`` (exact, differentiable).
+
+        ``K`` is embedded in ``(N, 4, 4)`` homogeneous form (``[[K, 0], [0, 1]]``), the
+        extrinsics are passed on, ``height`` and ``width`` become ``(N,)`` tensors in the
+        cameras' dtype (as kornia's ``PinholeCamera.from_parameters`` stores them). kornia
+        keeps one batch dimension: batch shape ``(B,)`` gives ``N = B``, other batch shapes are
+        flattened (``()`` -> ``(1,)``, ``(B, V)`` -> ``(B V,)``). :meth:`from_kornia` inverts
+        it exactly for ``(B,)`` cameras.
+
+        kornia's projection ignores the skew ``K[0, 1]`` and does not flag points behind the
+        camera (kornia issues 4555, 4267); its ``scale`` uses ``cx' = s cx`` (kornia issue
+        4263). Use :meth:`scale` before converting to keep the half-pixel rule.
+
+        Returns:
+            The kornia cameras.
+        """
+        K = self.intrinsics.reshape(-1, 3, 3)
+        E = self.extrinsics.reshape(-1, 4, 4)
+        K4 = torch.zeros(K.shape[0], 4, 4, dtype=K.dtype, device=K.device)
+        K4[:, :3, :3] = K
+        K4[:, 3, 3] = 1.0
+        n = K.shape[0]
+        height = torch.full((n,), float(self.height), dtype=self.dtype, device=self.device)
+        width = torch.full((n,), float(self.width), dtype=self.dtype, device=self.device)
+        return PinholeCamera(K4, E, height, width)
+
     def to(self, *args, **kwargs) -> Camera:
         """Move/cast like ``Tensor.to`` (device and/or dtype); returns a new camera."""
         return Camera(
@@ -271,7 +359,10 @@ class Camera:
     def scale(self, factor: float | Sequence[float]) -> Camera:
         """Cameras of the image resized by ``factor`` (half-pixel rule, :func:`scale_intrinsics`).
 
-        The new image size is ``round(H * sy), round(W * sx)``.
+        The new image size is ``round(H * sy), round(W * sx)``. kornia's
+        ``PinholeCamera.scale(s)`` gives ``cx' = s cx`` instead of ``s (cx + 0.5) - 0.5``
+        (kornia issue 4263): ``Camera.from_kornia(k).scale(s)`` and
+        ``Camera.from_kornia(k.scale(s))`` differ by ``(s - 1) / 2`` px in the principal point.
         """
         sx, sy = _factors(factor)
         K = scale_intrinsics(self.intrinsics, (sx, sy))
@@ -365,4 +456,39 @@ class Camera:
             f"Camera(batch_shape={tuple(self.batch_shape)}, size={self.height}x{self.width}, "
             f"dtype={self.dtype}, device={self.device})"
         )
+
+
+#: What the geometry functions accept as a camera argument.
+CameraLike = Camera | PinholeCamera
+
+
+def as_camera(camera: CameraLike, name: str = "camera") -> Camera:
+    """A :class:`Camera` from a ``Camera`` (returned as it is) or a kornia ``PinholeCamera``.
+
+    The one conversion at the boundary of every geometry function that takes cameras: a
+    ``Camera`` costs an ``isinstance`` check, a ``PinholeCamera`` goes through
+    :meth:`Camera.from_kornia`.
+
+    Args:
+        camera: the camera argument.
+        name: the argument's name for the error message.
+
+    Returns:
+        The cameras as a :class:`Camera`.
+
+    Raises:
+        ValueError: naming ``name`` for anything else, or when the kornia camera cannot be
+            converted (see :meth:`Camera.from_kornia`).
+    """
+    if isinstance(camera, Camera):
+        return camera
+    if isinstance(camera, PinholeCamera):
+        try:
+            return Camera.from_kornia(camera)
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from None
+    raise ValueError(
+        f"{name} must be a cvptools.geometry.Camera or a kornia PinholeCamera, "
+        f"got {type(camera).__name__}"
+    )
 

@@ -10,6 +10,15 @@ reference ray exactly, at the depth
 
 where ``e`` is the line's direction. This closed form is the ray intersection of
 docs/design.md section 1, item 6, without iteration.
+
+The two-view quantities kornia has primitives for are composed from kornia:
+:func:`fundamental_matrix` (``projection_from_KRt``, ``fundamental_from_projections``) and
+:func:`epipolar_lines` (``compute_correspond_epilines``). The per-pixel search range that the
+network runs every forward (:func:`epipolar_geometry`, :func:`depth_at_source_pixel`,
+:func:`residual_search_range`) keeps its closed form, pinned in
+``tests/geometry/test_kornia_interop.py`` to kornia's projection, epipolar lines and DLT
+triangulation of the shifted pixels. Every function taking cameras accepts
+:class:`~cvptools.geometry.Camera` or kornia ``PinholeCamera`` objects.
 """
 
 from __future__ import annotations
@@ -18,14 +27,22 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
+from kornia.geometry.camera import PinholeCamera
+from kornia.geometry.epipolar import (
+    compute_correspond_epilines,
+    fundamental_from_projections,
+    projection_from_KRt,
+)
 
 from cvptools._validation import check_batch, check_same_device, check_shape, check_tensor
-from cvptools.geometry.camera import DEPTH_EPS, Camera
-from cvptools.geometry.warping import project_rays, reference_rays
+from cvptools.geometry.camera import DEPTH_EPS, Camera, CameraLike, as_camera
+from cvptools.geometry.warping import _check_pair, project_rays, reference_rays
 
 __all__ = [
     "EpipolarGeometry",
     "epipolar_geometry",
+    "epipolar_lines",
+    "fundamental_matrix",
     "depth_at_source_pixel",
     "SearchRange",
     "residual_search_range",
@@ -67,20 +84,79 @@ def _check_depth(depth: torch.Tensor, ref: Camera, name: str = "depth") -> None:
     check_same_device((name, depth), ("ref", ref.intrinsics))
 
 
-def epipolar_geometry(depth: torch.Tensor, ref: Camera, src: Camera) -> EpipolarGeometry:
+def fundamental_matrix(ref: CameraLike, src: CameraLike) -> torch.Tensor:
+    """Fundamental matrices ``F`` with ``q^T F p = 0`` for a reference pixel ``p`` and its
+    source match ``q`` (homogeneous pixels, integer pixel centres).
+
+    Composed from kornia: ``fundamental_from_projections`` of the two projection matrices
+    ``projection_from_KRt(K, R, t)`` (full ``K``, skew included). Not normalised: entries scale
+    with the focal lengths and the baseline; a zero baseline gives ``F = 0``.
+
+    Args:
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
+        src: source cameras ``(B,)``.
+
+    Returns:
+        ``(B, 3, 3)`` in the cameras' dtype.
+    """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
+    _check_pair(ref, src)
+    P_ref = projection_from_KRt(ref.intrinsics, ref.rotation, ref.translation.unsqueeze(-1))
+    P_src = projection_from_KRt(src.intrinsics, src.rotation, src.translation.unsqueeze(-1))
+    return fundamental_from_projections(P_ref, P_src)
+
+
+def epipolar_lines(pixels: torch.Tensor, ref: CameraLike, src: CameraLike) -> torch.Tensor:
+    """Epipolar lines in the source image of reference pixels.
+
+    kornia's ``compute_correspond_epilines`` of :func:`fundamental_matrix`: lines
+    ``(a, b, c)`` with ``a u + b v + c = 0`` and ``a^2 + b^2 = 1``, so ``|a u + b v + c|`` is
+    the distance in source pixels of ``(u, v)`` to the line. The line holds the projections of
+    the reference pixel at every depth, also the part behind either camera.
+
+    Args:
+        pixels: reference pixels ``(B, N, 2)`` as ``(u, v)`` (sub-pixel allowed).
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
+        src: source cameras ``(B,)``.
+
+    Returns:
+        ``(B, N, 3)`` lines in the source image.
+    """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
+    B = _check_pair(ref, src)
+    check_tensor(pixels, "pixels")
+    check_shape(pixels, "pixels", ("B", "N", 2))
+    check_batch(B, pixels.shape[0], "pixels")
+    check_same_device(("pixels", pixels), ("ref", ref.intrinsics))
+    F = fundamental_matrix(ref, src)
+    return compute_correspond_epilines(pixels.to(F.dtype), F)
+
+
+def epipolar_geometry(
+    depth: torch.Tensor, ref: CameraLike, src: CameraLike
+) -> EpipolarGeometry:
     """Project each reference pixel at its depth into ``src`` and give the epipolar direction.
+
+    The projection is ``K_s (R X + t)`` of the back-projected point (what kornia's
+    ``PinholeCamera.unproject`` then ``project`` give, with skew), and ``direction`` is the
+    unit tangent of :func:`epipolar_lines` at it, oriented towards larger depth.
 
     Args:
         depth: reference depth map ``(B, H, W)`` (scene unit); pixels with depth <= 0 or
             non-finite depth are returned invalid.
-        ref: reference cameras ``(B,)`` of image size ``(H, W)``.
+        ref: reference cameras ``(B,)`` of image size ``(H, W)`` (``Camera`` or kornia
+            ``PinholeCamera``).
         src: source cameras ``(B,)``.
 
     Returns:
         :class:`EpipolarGeometry` with ``pixels`` and ``direction`` ``(B, H, W, 2)``.
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     check_tensor(depth, "depth")
     _check_depth(depth, ref)
+    # Closed form on the rays of reference_rays, not kornia's unproject/project + epilines: the
+    # residual range runs it per view and level, and the tangent needs no F (pinned to kornia
+    # in the tests).
     a, b = reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
     bb = b[:, None, None, :]
     good_depth = torch.isfinite(depth) & (depth > 0)
@@ -112,6 +188,8 @@ def depth_at_source_pixel(
         is beyond the epipole or the ray's vanishing point (no intersection in front of both
         cameras); invalid depths are set to NaN.
     """
+    # The two-ray intersection in closed form instead of kornia's triangulate_points (a
+    # per-pixel SVD/eigh): this is the per-forward inner step. Pinned to it in the tests.
     e = geometry.direction
     q = geometry.pixels + shift * e if not torch.is_tensor(shift) else (
         geometry.pixels + shift.unsqueeze(-1) * e
@@ -147,14 +225,16 @@ class SearchRange(NamedTuple):
         return self.upper - self.lower
 
 
-def _as_views(srcs: Camera | Sequence[Camera]) -> list[Camera]:
+def _as_views(srcs: CameraLike | Sequence[CameraLike]) -> list[Camera]:
+    if isinstance(srcs, PinholeCamera):
+        srcs = as_camera(srcs, "srcs")
     if isinstance(srcs, Camera):
         if len(srcs.batch_shape) == 1:
             return [srcs]
         if len(srcs.batch_shape) != 2:
             raise ValueError(f"srcs must have batch shape (B,) or (B, N), got {srcs.batch_shape}")
         return [srcs.view(i) for i in range(srcs.batch_shape[1])]
-    views = list(srcs)
+    views = [as_camera(v, f"srcs[{i}]") for i, v in enumerate(srcs)]
     if not views:
         raise ValueError("srcs must hold at least one source camera")
     return views
@@ -162,8 +242,8 @@ def _as_views(srcs: Camera | Sequence[Camera]) -> list[Camera]:
 
 def residual_search_range(
     depth: torch.Tensor,
-    ref: Camera,
-    srcs: Camera | Sequence[Camera],
+    ref: CameraLike,
+    srcs: CameraLike | Sequence[CameraLike],
     pixel_radius: float = 2.0,
     reduction: str = "mean",
 ) -> SearchRange:
@@ -178,9 +258,12 @@ def residual_search_range(
 
     Args:
         depth: current depth estimate ``(B, H, W)`` (> 0, scene unit).
-        ref: reference cameras ``(B,)`` of image size ``(H, W)`` (the depth map's level).
-        srcs: source cameras, batch shape ``(B, N)`` or a list of ``(B,)`` cameras, with the
-            intrinsics of the same pyramid level as ``ref``.
+        ref: reference cameras ``(B,)`` of image size ``(H, W)`` (the depth map's level), a
+            ``Camera`` or a kornia ``PinholeCamera``.
+        srcs: source cameras, batch shape ``(B, N)`` or a list of ``(B,)`` cameras (``Camera``
+            or ``PinholeCamera``), with the intrinsics of the same pyramid level as ``ref``.
+            A kornia camera scaled with its own ``PinholeCamera.scale`` has its principal point
+            off by ``(s - 1) / 2`` px (kornia issue 4263): scale a :class:`Camera` instead.
         pixel_radius: ``r`` in source pixels (> 0); the paper uses 2.
         reduction: one of ``"mean"``, ``"min"``, ``"max"``.
 
@@ -191,6 +274,7 @@ def residual_search_range(
         >>> rng = residual_search_range(depth_up, cams_l.view(0), src_cams_l)
         >>> spacing = rng.span / 8   # M = 8 residual hypotheses, ~0.5 px apart
     """
+    ref = as_camera(ref, "ref")
     check_tensor(depth, "depth")
     _check_depth(depth, ref)
     if not (float(pixel_radius) > 0 and torch.isfinite(torch.tensor(float(pixel_radius)))):

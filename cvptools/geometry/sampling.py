@@ -4,6 +4,12 @@ Depth samples whose projections in a source image are closer than ~0.5 px carry 
 information (bilinear sampling cannot tell them apart). So the coarse level gets just enough
 fronto-parallel planes for neighbouring planes to project ~0.5 px apart, and each finer level
 searches ``±2`` px along the epipolar line with 8 hypotheses (0.5 px apart).
+
+Every function taking cameras accepts :class:`~cvptools.geometry.Camera` or kornia
+``PinholeCamera`` objects. kornia's nearest primitive, ``DepthWarper.compute_subpixel_step``,
+gives half a pixel of parallax in inverse depth at the image centre only; the functions here
+measure the projections of every (strided) pixel, so they stay the package's own and are pinned
+to kornia's step for rectified stereo in ``tests/geometry/test_kornia_interop.py``.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from cvptools._validation import (
     check_shape,
     check_tensor,
 )
-from cvptools.geometry.camera import Camera
+from cvptools.geometry.camera import Camera, CameraLike, as_camera
 from cvptools.geometry.epipolar import _as_views, residual_search_range
 from cvptools.geometry.warping import project_reference_rays
 
@@ -56,7 +62,7 @@ def _check_pixels(value: float, name: str) -> None:
 
 
 def depth_interval_for_pixel_shift(
-    depth: torch.Tensor, ref: Camera, src: Camera, pixels: float = 0.5
+    depth: torch.Tensor, ref: CameraLike, src: CameraLike, pixels: float = 0.5
 ) -> torch.Tensor:
     """Depth step that moves a reference pixel's projection by ``pixels`` px in ``src``.
 
@@ -67,7 +73,7 @@ def depth_interval_for_pixel_shift(
 
     Args:
         depth: ``(B, H, W)`` depths (> 0, scene unit).
-        ref: reference cameras ``(B,)``.
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
         src: one source view ``(B,)``.
         pixels: the image displacement ``p`` (finite, > 0) in source pixels.
 
@@ -76,13 +82,14 @@ def depth_interval_for_pixel_shift(
         point behind a camera, or the shift passes the epipole/vanishing point).
     """
     _check_pixels(pixels, "pixels")
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     rng = residual_search_range(depth, ref, src, pixel_radius=pixels, reduction="mean")
     return torch.where(rng.valid, rng.span / 2, torch.full_like(depth, float("nan")))
 
 
 def epipolar_segment_length(
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     depth_min: torch.Tensor,
     depth_max: torch.Tensor,
     stride: int = 4,
@@ -94,7 +101,7 @@ def epipolar_segment_length(
     ignored (they have no cost anyway), unless no pixel is inside.
 
     Args:
-        ref: reference cameras ``(B,)``.
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
         src: source cameras ``(B,)``.
         depth_min: ``(B,)`` near depth (> 0, scene unit).
         depth_max: ``(B,)`` far depth (> depth_min).
@@ -107,6 +114,7 @@ def epipolar_segment_length(
         ValueError: on a bad range (shape, batch, device, non-finite, non-positive, swapped),
             ``ref`` not ``(B,)`` cameras, or ``stride < 1``.
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     _check_range(ref, depth_min, depth_max)
     if not isinstance(stride, int) or stride < 1:
         raise ValueError(f"stride must be an int >= 1, got {stride!r}")
@@ -127,8 +135,8 @@ def epipolar_segment_length(
 
 
 def num_depth_planes(
-    ref: Camera,
-    srcs: Camera | Sequence[Camera],
+    ref: CameraLike,
+    srcs: CameraLike | Sequence[CameraLike],
     depth_min: torch.Tensor,
     depth_max: torch.Tensor,
     pixel_interval: float = 0.5,
@@ -140,7 +148,8 @@ def num_depth_planes(
     then reduced over source views) divided by ``pixel_interval``, rounded up.
 
     Args:
-        ref: reference cameras ``(B,)`` at the level's resolution.
+        ref: reference cameras ``(B,)`` at the level's resolution (``Camera`` or kornia
+            ``PinholeCamera``).
         srcs: source cameras ``(B, N)`` or a list of ``(B,)`` cameras, same level.
         depth_min: ``(B,)`` near depth (> 0).
         depth_max: ``(B,)`` far depth (> depth_min).
@@ -158,6 +167,7 @@ def num_depth_planes(
     Example:
         >>> num_depth_planes(cams.view(0), src_cams, dmin, dmax)   # (B,) plane counts
     """
+    ref = as_camera(ref, "ref")
     _check_range(ref, depth_min, depth_max)
     _check_pixels(pixel_interval, "pixel_interval")
     if reduction not in ("mean", "min", "max"):

@@ -6,6 +6,14 @@ through one code path: a reference pixel ``p`` at depth ``d`` lands in the sourc
     x_s ~ d * A p + b,    A = K_s R_s R_r^-1 K_r^-1,    b = K_s (t_s - R_s R_r^-1 t_r),
 
 which is exactly ``H(d) p`` for the plane ``z_r = d``: ``H(d) = A + b e_3^T K_r^-1 / d``.
+
+Every function taking cameras accepts :class:`~cvptools.geometry.Camera` objects or kornia
+``PinholeCamera`` objects (converted once by :func:`~cvptools.geometry.as_camera`). The
+plane-sweep homographies are composed from kornia's ``relative_camera_motion`` and
+``projection_from_KRt``; the per-forward functions (:func:`relative_projection`,
+:func:`reference_rays`, :func:`project_rays`, :func:`sample_along_rays`) keep their own batched
+arithmetic, pinned to kornia's projection, ``DepthWarper`` and ``warp_frame_depth`` in
+``tests/geometry/test_kornia_interop.py``.
 """
 
 from __future__ import annotations
@@ -13,9 +21,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from kornia.geometry.conversions import convert_points_to_homogeneous
+from kornia.geometry.epipolar import projection_from_KRt, relative_camera_motion
 
 from cvptools._validation import check_batch, check_positive, check_same_device, check_shape
-from cvptools.geometry.camera import DEPTH_EPS, Camera
+from cvptools.geometry.camera import DEPTH_EPS, Camera, CameraLike, as_camera
 
 __all__ = [
     "OUTSIDE_GRID",
@@ -32,6 +41,7 @@ __all__ = [
 
 
 def _check_pair(ref: Camera, src: Camera) -> int:
+    # Callers convert with as_camera first; this guards the private entry points.
     if not isinstance(ref, Camera) or not isinstance(src, Camera):
         raise ValueError("ref and src must be cvptools.geometry.Camera objects")
     if len(ref.batch_shape) != 1:
@@ -43,11 +53,17 @@ def _check_pair(ref: Camera, src: Camera) -> int:
     return ref.batch_shape[0]
 
 
-def relative_projection(ref: Camera, src: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+def relative_projection(
+    ref: CameraLike, src: CameraLike
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The affine map from reference pixels and depth to homogeneous source pixels.
 
+    ``[A | b]`` is kornia's ``projection_from_KRt(K_s, R, t)`` of the relative motion
+    ``relative_camera_motion(R_r, t_r, R_s, t_s)``, with ``A``'s block right-multiplied by
+    ``K_r^-1``.
+
     Args:
-        ref: reference cameras, batch shape ``(B,)``.
+        ref: reference cameras, batch shape ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
         src: source cameras, batch shape ``(B,)``.
 
     Returns:
@@ -55,7 +71,10 @@ def relative_projection(ref: Camera, src: Camera) -> tuple[torch.Tensor, torch.T
         at depth ``d`` projects to ``d A p + b`` (homogeneous source pixel, last entry = source
         depth).
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     _check_pair(ref, src)
+    # Written out rather than composed from kornia: it runs per view and forward, and the
+    # 3x3 products are all it needs (pinned to projection_from_KRt in the tests).
     R_rel = src.rotation @ ref.rotation.transpose(-1, -2)
     t_rel = src.translation - (R_rel @ ref.translation.unsqueeze(-1)).squeeze(-1)
     A = src.intrinsics @ R_rel @ torch.linalg.inv(ref.intrinsics)
@@ -63,27 +82,41 @@ def relative_projection(ref: Camera, src: Camera) -> tuple[torch.Tensor, torch.T
     return A, b
 
 
-def plane_sweep_homographies(ref: Camera, src: Camera, depths: torch.Tensor) -> torch.Tensor:
+def plane_sweep_homographies(
+    ref: CameraLike, src: CameraLike, depths: torch.Tensor
+) -> torch.Tensor:
     """Homographies from reference to source pixels for fronto-parallel planes (paper eq. 1).
 
-    The planes are ``z = d`` in the reference camera frame (normal = reference principal axis).
+    The planes are ``z = d`` in the reference camera frame (normal = reference principal axis):
+    ``H(d) = K_s (R + t n^T / d) K_r^-1`` with ``[R | t]`` the motion from the reference to the
+    source camera and ``n = (0, 0, 1)``. Composed from kornia: the motion is
+    ``relative_camera_motion``, ``P = K_s [R | t]`` is ``projection_from_KRt``, and
+    ``H(d) = P [K_r^-1; n^T K_r^-1 / d]`` (a reference pixel at depth ``d`` is the homogeneous
+    point ``(K_r^-1 p, 1 / d)`` up to scale). The full ``K`` is used, skew included. Apply them
+    with ``kornia.geometry.linalg.transform_points`` or
+    ``kornia.geometry.transform.warp_perspective`` (``align_corners=True``).
 
     Args:
-        ref: reference cameras, batch shape ``(B,)``.
+        ref: reference cameras, batch shape ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
         src: source cameras, batch shape ``(B,)``.
         depths: plane depths ``(B, M)``, > 0, in the scene unit.
 
     Returns:
         ``(B, M, 3, 3)`` homographies mapping homogeneous reference pixels to source pixels.
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     B = _check_pair(ref, src)
     check_shape(depths, "depths", ("B", "M"))
     check_batch(B, depths.shape[0], "depths")
     check_same_device(("ref", ref.intrinsics), ("depths", depths))
     check_positive(depths, "depths")
-    A, b = relative_projection(ref, src)
-    K_inv_row = torch.linalg.inv(ref.intrinsics)[:, 2, :]  # e_3^T K_r^-1, (B, 3)
-    outer = b.unsqueeze(-1) * K_inv_row.unsqueeze(-2)  # (B, 3, 3)
+    R, t = relative_camera_motion(
+        ref.rotation, ref.translation.unsqueeze(-1), src.rotation, src.translation.unsqueeze(-1)
+    )
+    P = projection_from_KRt(src.intrinsics, R, t)  # (B, 3, 4)
+    K_inv = torch.linalg.inv(ref.intrinsics)
+    A = P[..., :3] @ K_inv  # (B, 3, 3)
+    outer = P[..., 3:] @ K_inv[:, 2:, :]  # (B, 3, 3): P's last column times n^T K_r^-1
     return A.unsqueeze(1) + outer.unsqueeze(1) / depths.to(A.dtype)[..., None, None]
 
 
@@ -132,8 +165,8 @@ def pixel_to_grid(
 
 
 def reference_rays(
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     dtype: torch.dtype | None = None,
     pixels: torch.Tensor | None = None,
     normalized: bool = False,
@@ -143,7 +176,8 @@ def reference_rays(
     pixel ``d A p + b``.
 
     Args:
-        ref: reference cameras ``(B,)``; their image size ``(H, W)`` defines the pixel grid.
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``); their image
+            size ``(H, W)`` defines the pixel grid.
         src: source cameras ``(B,)``.
         dtype: dtype of the result (the cameras' by default).
         pixels: optional ``(B, P)`` flat reference pixel indices ``v W + u``: rays of those
@@ -155,16 +189,22 @@ def reference_rays(
     Returns:
         ``rays`` ``(B, H, W, 3)`` (``(B, P, 3)`` with ``pixels``) and ``offset`` ``(B, 3)``.
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
+    # One einsum over the pixel grid instead of kornia's unproject + project: the network
+    # runs it per view and level, and kornia's projection would drop the skew K[0, 1]. Pinned
+    # to PinholeCamera.unproject/project and normalize_pixel_coordinates in the tests.
     A, b = relative_projection(ref, src)
     dtype = A.dtype if dtype is None else dtype
     A, b = A.to(dtype), b.to(dtype)
-    if normalized:
-        N = pixel_to_grid(src.height, src.width, dtype, A.device)
-        A, b = N @ A, b @ N.T
     grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
     if pixels is None:
-        return torch.einsum("bij,hwj->bhwi", A, grid), b
-    return torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels]), b
+        rays = torch.einsum("bij,hwj->bhwi", A, grid)
+    else:
+        rays = torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels])
+    if normalized:
+        N = pixel_to_grid(src.height, src.width, dtype, A.device)
+        rays, b = rays @ N.T, b @ N.T
+    return rays, b
 
 
 def project_rays(
@@ -183,6 +223,8 @@ def project_rays(
         (depth > :data:`~cvptools.geometry.DEPTH_EPS`). Where ``front`` is False ``xy`` is
         finite garbage (divided by 1 instead of the depth): mask it before use.
     """
+    # kornia's project_points / cam2pixel neither flag points behind the camera nor keep the
+    # gradient finite there (kornia issues 4555, 4267): the divide is written out.
     lead = (slice(None),) + (None,) * (rays.dim() - 1)
     x = torch.addcmul(offset[lead], depth.unsqueeze(-1), rays.unsqueeze(1))
     z = x[..., 2]
@@ -229,6 +271,9 @@ def sample_along_rays(
         front of the source camera and the position read lies inside
         ``[0, W_s - 1] x [0, H_s - 1]``.
     """
+    # Own grid_sample call rather than DepthWarper / warp_frame_depth: those take one depth map
+    # per call (no M hypotheses in one batch), one K for both frames (warp_frame_depth, kornia
+    # issue 642) and no validity mask. Pinned to both in the tests.
     B, _, Hs, Ws = src_features.shape
     M, h, w = depth.shape[1:]
     grid, front = project_rays(depth, rays, offset)
@@ -253,12 +298,13 @@ def sample_along_rays(
 
 
 def project_reference_rays(
-    ref: Camera, src: Camera, depth_hypotheses: torch.Tensor
+    ref: CameraLike, src: CameraLike, depth_hypotheses: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Project every reference pixel at every hypothesis depth into the source view.
 
     Args:
-        ref: reference cameras ``(B,)``; their image size ``(H, W)`` defines the pixel grid.
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``); their image
+            size ``(H, W)`` defines the pixel grid.
         src: source cameras ``(B,)``.
         depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths (> 0).
 
@@ -267,6 +313,7 @@ def project_reference_rays(
         ``front`` ``(B, M, H, W)`` bool, False where the point is behind the source camera
         (those pixels are set to -1e4, far outside any image).
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     B = _check_pair(ref, src)
     H, W = ref.image_size
     check_same_device(("ref", ref.intrinsics), ("depth_hypotheses", depth_hypotheses))
@@ -279,8 +326,8 @@ def project_reference_rays(
 
 def warp_to_reference(
     src_features: torch.Tensor,
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     depth_hypotheses: torch.Tensor,
     align_corners: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -290,12 +337,18 @@ def warp_to_reference(
     residual hypotheses (``(B, M, H, W)``, paper eq. 3). Sampling is bilinear with
     ``align_corners=True`` (pixel centres at integers). A sample is valid when its point is in
     front of the source camera and its projection lies inside ``[0, W_s-1] x [0, H_s-1]``;
-    invalid samples are exactly zero. Differentiable w.r.t. ``src_features`` and
-    ``depth_hypotheses``.
+    invalid samples are exactly zero. Differentiable w.r.t. ``src_features``,
+    ``depth_hypotheses`` and the camera tensors.
+
+    At a per-pixel depth map (``M = 1``) this is kornia's ``warp_frame_depth`` with two
+    intrinsics instead of one (kornia issue 642), and for planes it is ``DepthWarper`` with
+    ``pinhole_dst = src`` and ``pinhole_src = ref``, both up to the validity mask (kornia reads
+    the zero padding within 1 px outside the image, here such samples are 0).
 
     Args:
         src_features: source feature maps ``(B, C, H_s, W_s)`` matching ``src``'s image size.
-        ref: reference cameras ``(B,)`` with image size ``(H, W)`` (the output grid).
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``) with image
+            size ``(H, W)`` (the output grid).
         src: source cameras ``(B,)`` with image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` or ``(B, M, H, W)`` depths (> 0, scene unit).
         align_corners: see :func:`sample_along_rays` (``False``: the released sampling rule).
@@ -306,6 +359,7 @@ def warp_to_reference(
     Example:
         >>> vol, valid = warp_to_reference(feat_src, cams.view(0), cams.view(1), planes)
     """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
     B = _check_pair(ref, src)
     check_shape(src_features, "src_features", ("B", "C", src.height, src.width))
     check_batch(B, src_features.shape[0], "src_features")

@@ -81,8 +81,10 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         ValueError: not a file torch can read safely (the message names the file).
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    if not path.is_file():
+        raise ValueError(f"{path}: not a regular file (a checkpoint is a .pt file)")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt or unsafe files

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +15,8 @@ from torch import nn
 from cvptools._atomic import atomic_path
 from cvptools._validation import (
     check_batch,
+    check_camera_matrices,
+    check_image_range,
     check_positive,
     check_same_device,
     check_shape,
@@ -44,7 +47,11 @@ from cvptools.models.legacy import (
     truncated_window_confidence,
 )
 
-__all__ = ["CVPOutput", "CVPMVSNet", "BUNDLED_WEIGHTS"]
+__all__ = ["CVPOutput", "CVPMVSNet", "BUNDLED_WEIGHTS", "RANGE_EDGE_SHARE"]
+
+#: Share of the coarsest level's probability mass on the first and last plane above which
+#: :meth:`CVPMVSNet.forward` warns that the depth range does not bracket the scene.
+RANGE_EDGE_SHARE = 0.5
 
 #: The weights :meth:`CVPMVSNet.pretrained` loads (trained on synthetic scenes).
 BUNDLED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "cvp_synthetic.pt"
@@ -188,11 +195,25 @@ class CVPMVSNet(nn.Module):
         depth_min: torch.Tensor,
         depth_max: torch.Tensor,
     ) -> None:
-        """The shape, range and device checks of :meth:`forward` (``ValueError`` on failure)."""
+        """The shape, range, camera and device checks of :meth:`forward`.
+
+        Images must be finite RGB in ``[0, 1]`` (up to
+        :data:`~cvptools._validation.IMAGE_RANGE_ATOL`); every camera must pass
+        :func:`~cvptools._validation.check_camera_matrices` (finite, last rows ``(0, 0, 0, 1)``
+        and ``(0, 0, 1)``, positive focal lengths, an orthonormal rotation block with det +1).
+        Costs one min/max reduction over the images and a check of ``B x V`` small matrices.
+
+        Raises:
+            ValueError: naming the argument (and, for cameras, the batch and view index).
+        """
         check_shape(images, "images", ("B", "V", 3, "H", "W"))
         B, V = images.shape[:2]
+        if B < 1:
+            raise ValueError(f"images must hold a batch of B >= 1 samples, got B={B}")
         if V < 2:
             raise ValueError(f"images must hold a reference and >= 1 source view, got V={V}")
+        if images.shape[3] < 1 or images.shape[4] < 1:
+            raise ValueError(f"images must not be empty, got shape {tuple(images.shape)}")
         check_shape(intrinsics, "intrinsics", (B, V, 3, 3))
         check_shape(extrinsics, "extrinsics", (B, V, 4, 4))
         for name, t in (("depth_min", depth_min), ("depth_max", depth_max)):
@@ -205,6 +226,36 @@ class CVPMVSNet(nn.Module):
         check_same_device(
             ("images", images), ("intrinsics", intrinsics), ("extrinsics", extrinsics),
             ("depth_min", depth_min), ("depth_max", depth_max),
+        )
+        check_image_range(images, "images")
+        check_camera_matrices(intrinsics, extrinsics)
+
+    @staticmethod
+    def _warn_if_range_misses_scene(
+        prob: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor
+    ) -> None:
+        """``RuntimeWarning`` when more than :data:`RANGE_EDGE_SHARE` of a sample's coarse
+        probability mass ``prob`` ``(B, M, h, w)`` lies on the first or last plane: the scene
+        is probably nearer than ``depth_min`` or farther than ``depth_max``, and the depth
+        there is clamped to the range. One reduction over two planes, one transfer."""
+        if prob.shape[1] < 3:  # with 2 planes every pixel sits on the first or the last
+            return
+        with torch.no_grad():
+            edges = prob.detach()[:, [0, -1]].mean(dim=(2, 3)).cpu().tolist()  # (B, 2)
+        bad = [b for b, (first, last) in enumerate(edges) if first + last > RANGE_EDGE_SHARE]
+        if not bad:
+            return
+        b = max(bad, key=lambda i: sum(edges[i]))
+        first, last = edges[b]
+        side = ("nearer than depth_min" if first >= last else "farther than depth_max")
+        warnings.warn(
+            f"depth range may not bracket the scene: in batch element {b} ({len(bad)} of "
+            f"{len(edges)} affected) {first:.0%} of the coarsest level's probability mass "
+            f"sits on the first plane (depth_min = {float(depth_min[b]):g}) and {last:.0%} on "
+            f"the last (depth_max = {float(depth_max[b]):g}); the scene looks {side}: widen "
+            "depth_min / depth_max",
+            RuntimeWarning,
+            stacklevel=5,  # the caller of net(...): forward, _call_impl, _wrapped_call_impl
         )
 
     def check_size(self, height: int, width: int) -> int:
@@ -240,6 +291,16 @@ class CVPMVSNet(nn.Module):
         Returns:
             :class:`CVPOutput`; with scalar residual spacings (released numerics)
             ``search_ranges[l]`` is ``D_up ± M/2 Δ``, so its ``span / M`` is the spacing.
+
+        Raises:
+            ValueError: from :meth:`validate_inputs` (shapes, B >= 1, images in [0, 1],
+                cameras, depth range, devices) or :meth:`check_size`.
+
+        Warns:
+            RuntimeWarning: in eval mode, at most once per call, when more than
+                :data:`RANGE_EDGE_SHARE` of a sample's coarsest-level probability mass sits on
+                the first and last plane (``depth_min`` / ``depth_max`` do not bracket the
+                scene). Training data brings its own ranges, so training mode skips it.
         """
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
@@ -291,6 +352,8 @@ class CVPMVSNet(nn.Module):
             logits = self._regularize(engine, cost, lp)
             del cost
             depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
+            if level == levels - 1 and not self.training:
+                self._warn_if_range_misses_scene(prob, depth_min, depth_max)
             if opts.confidence_window:
                 conf = truncated_window_confidence(prob, cfg.confidence_window)
             del prob
@@ -356,7 +419,18 @@ class CVPMVSNet(nn.Module):
         payload = read_checkpoint(path, map_location)
         if not isinstance(payload, dict) or "state_dict" not in payload:
             raise ValueError(f"{path}: not a cvptools checkpoint (no 'state_dict')")
-        net = cls(CVPConfig.from_dict(payload.get("config", {})))
+        config, state = payload.get("config", {}), payload["state_dict"]
+        if not isinstance(config, dict) or not isinstance(state, dict):
+            raise ValueError(f"{path}: not a cvptools checkpoint ('config' and 'state_dict' "
+                             f"must be dicts, got {type(config).__name__}, "
+                             f"{type(state).__name__})")
+        if not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+            raise ValueError(f"{path}: 'state_dict' must map names to tensors")
+        try:
+            config = CVPConfig.from_dict(config)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: invalid config: {exc}") from None
+        net = cls(config)
         net._load_weights(payload["state_dict"], path)
         return net
 

@@ -129,7 +129,7 @@ def render_cloud(ply: str | os.PathLike, png: str | os.PathLike, view=None,
         view: an unbatched or ``(1,)`` :class:`~cvptools.geometry.camera.Camera` to render from.
         window_size: ``(width, height)`` of the picture (px).
     """
-    from cvptools.pipeline._ply import read_ply
+    from cvptools.data.ply import read_ply
 
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     cloud = read_ply(ply)

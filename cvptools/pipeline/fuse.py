@@ -34,11 +34,12 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from cvptools._atomic import remove_stale_temps
 from cvptools.data.io import read_cam_txt, read_image, read_pair_txt, read_pfm
+from cvptools.data.ply import PlyWriter
 from cvptools.data.scene import IMAGE_EXTENSIONS, image_file_size
 from cvptools.geometry.camera import DEPTH_EPS, Camera, scale_intrinsics
 from cvptools.geometry.warping import relative_projection
-from cvptools.pipeline._ply import PlyWriter
 
 __all__ = [
     "FuseSettings",
@@ -396,7 +397,8 @@ def fuse_depth_maps(
 
     Args:
         scene_dir: the inference output of one scene (``OUT/{scene}``).
-        out_ply: target PLY (written atomically).
+        out_ply: target PLY (written atomically; temporary files a killed fusion left in its
+            folder are removed first).
         params: thresholds (default: the ``dtu`` preset).
         settings: normals, device, dtype, memory bounds and progress (:class:`FuseSettings`).
         view_ids: reference views to fuse (default all; sources are always all views).
@@ -419,6 +421,7 @@ def fuse_depth_maps(
         raise TypeError(f"settings must be a FuseSettings, got {type(settings).__name__}")
     normals, device, dtype = settings.normals, settings.device, settings.dtype
     progress, chunk = settings.progress, settings.chunk
+    remove_stale_temps(Path(out_ply).parent)  # temporaries of a killed fusion
     maps = DepthMapSet(scene_dir, settings.cache_size)
     refs = maps.view_ids if view_ids is None else [int(v) for v in view_ids]
     for v in refs:

@@ -12,10 +12,14 @@ evaluation read it like any other scene)::
     pair.txt                       the scene's pair.txt
     infer.json                     settings (size, crop, levels, model) and timing
 
-Every file is written atomically. A view is *finished* when both PFMs exist: the depth PFM is
-written first and the confidence PFM last, after the previews, image and camera, so an
-interrupted run is resumed by running it again (finished views are skipped unless
-``overwrite``).
+Every file is written atomically. A view is *finished* when both PFMs read back whole: a
+``Pf`` header of the inference size and exactly its payload (:func:`view_finished` checks the
+header and the file size, without decoding the pixels). The depth PFM is written first and
+the confidence PFM last, after the previews, image and camera, so an interrupted run is
+resumed by running it again: finished views are skipped unless ``overwrite`` (their image and
+camera are rewritten when they do not read back whole), every other view is computed again.
+A run first removes the temporary files a killed run left in the folders it writes
+(:func:`cvptools._atomic.remove_stale_temps`).
 
 Timing (``infer.json`` ``"timing"``: ``seconds`` of network passes, the ``views`` they
 computed, ``seconds_per_view = seconds / views``, ``world_size``, ``device``; the figures are
@@ -61,12 +65,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cvptools._atomic import atomic_write_text
-from cvptools.data.io import write_cam_txt, write_image, write_pair_txt, write_pfm
+from cvptools._atomic import atomic_write_text, remove_stale_temps
+from cvptools.data.io import (
+    read_cam_txt,
+    write_cam_txt,
+    write_image,
+    write_pair_txt,
+    write_pfm,
+)
 from cvptools.data.scene import MVSScene
 from cvptools.geometry.camera import crop_intrinsics, scale_intrinsics
 from cvptools.geometry.sampling import plan_pyramid
 from cvptools.models import PRECISIONS, CVPConfig, CVPMVSNet
+from cvptools.models.released import load_any_checkpoint
 
 __all__ = [
     "CROP_MODES",
@@ -86,6 +97,8 @@ __all__ = [
     "resolve_device",
     "scene_image_size",
     "view_paths",
+    "view_finished",
+    "output_folders",
 ]
 
 #: Accepted values of the ``crop`` argument.
@@ -214,10 +227,8 @@ def load_model(
         net = CVPMVSNet.pretrained()
     else:
         path = Path(weights)
-        if not path.is_file():
+        if not path.exists():
             raise FileNotFoundError(f"checkpoint not found: {path}")
-        from cvptools.models.released import load_any_checkpoint
-
         net = load_any_checkpoint(path, True if legacy else None)
     if planes is None and getattr(net.config, "legacy", None) is None:
         overrides["coarse_planes"] = 96
@@ -384,6 +395,79 @@ def view_paths(out_dir: str | os.PathLike, view_id: int) -> dict[str, Path]:
         "image": d / "images" / f"{name}.png",
         "cam": d / "cams" / f"{name}_cam.txt",
     }
+
+
+def output_folders(out_dir: str | os.PathLike) -> list[Path]:
+    """The folders :func:`infer_scene` writes into for one scene output ``out_dir``."""
+    d = Path(out_dir)
+    return [d] + [d / n for n in ("depth_est", "confidence", "previews", "images", "cams")]
+
+
+def _pfm_whole(path: Path, size: tuple[int, int]) -> bool:
+    """Whether ``path`` is a grey PFM of ``size`` ``(H, W)`` holding exactly its payload.
+
+    Only the header is read; the payload is checked by the file size.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(128)
+            total = os.fstat(f.fileno()).st_size
+    except OSError:
+        return False
+    tok, pos = [], 0
+    while len(tok) < 4:
+        while pos < len(head) and head[pos:pos + 1].isspace():
+            pos += 1
+        start = pos
+        while pos < len(head) and not head[pos:pos + 1].isspace():
+            pos += 1
+        if start == pos or pos >= len(head):
+            return False
+        tok.append(head[start:pos])
+    pos += 1  # the whitespace byte ending the header
+    try:
+        w, h, scale = int(tok[1]), int(tok[2]), float(tok[3])
+    except ValueError:
+        return False
+    if tok[0] != b"Pf" or (h, w) != tuple(size) or not np.isfinite(scale) or scale == 0:
+        return False
+    return total - pos in (h * w * 4, h * w * 4 + 1)
+
+
+def _png_whole(path: Path) -> bool:
+    """Whether ``path`` starts with the PNG signature and ends with the ``IEND`` chunk."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                return False
+            f.seek(-12, os.SEEK_END)
+            return f.read(12) == b"\0\0\0\0IEND\xaeB`\x82"
+    except OSError:
+        return False
+
+
+def _inputs_whole(paths: dict[str, Path]) -> bool:
+    if not _png_whole(paths["image"]):
+        return False
+    try:
+        read_cam_txt(paths["cam"])
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def view_finished(out_dir: str | os.PathLike, view_id: int, size: tuple[int, int]) -> bool:
+    """Whether a view of an :func:`infer_scene` output is finished: its depth and confidence
+    PFMs read back whole at ``size`` ``(H, W)`` (header and file size checked, pixels not
+    decoded).
+
+    Args:
+        out_dir: one scene's output folder.
+        view_id: the view.
+        size: the inference size ``(H, W)`` (:attr:`InputPlan.size`).
+    """
+    paths = view_paths(out_dir, view_id)
+    return _pfm_whole(paths["depth"], size) and _pfm_whole(paths["confidence"], size)
 
 
 def _colourise(values: np.ndarray, lo: float, hi: float, cmap: str) -> np.ndarray:
@@ -624,6 +708,7 @@ def infer_scene(
     previous_timing = _previous_timing(old)
     ids = scene.view_ids if view_ids is None else [scene.view(v).id for v in view_ids]
     mine = ids[rank::world_size]
+    remove_stale_temps(output_folders(out_dir))
     if rank == 0:
         write_pair_txt(out_dir / "pair.txt",
                        {v.id: list(zip(v.source_ids, v.scores)) for v in scene.views})
@@ -637,8 +722,8 @@ def infer_scene(
     (th, tw), crop_box = plan.resized, plan.crop
     for vid in bar:
         paths = view_paths(out_dir, vid)
-        if not overwrite and paths["depth"].is_file() and paths["confidence"].is_file():
-            if not (paths["cam"].is_file() and paths["image"].is_file()):
+        if not overwrite and view_finished(out_dir, vid, plan.size):
+            if not _inputs_whole(paths):
                 sample = scene.sample(vid, 1, size=(th, tw), crop=crop_box)
                 _write_view_inputs(scene, vid, plan, sample, paths)
             result.skipped.append(vid)

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import torch
 
+from cvptools._atomic import remove_stale_temps
 from cvptools.data.scene import MVSScene
 from cvptools.models import CVPMVSNet
 from cvptools.pipeline.evaluate import (
@@ -232,6 +233,7 @@ def reconstruct_scene(
     if settings.evaluate:
         t0 = time.perf_counter()
         eval_dir = inf.out_dir / "eval"
+        remove_stale_temps(eval_dir)  # temporaries of a killed evaluation
         if any(v.depth_path is not None for v in scene.views):
             report.depth = evaluate_depth_dir(inf.out_dir, scene.root, DEPTH_THRESHOLDS)["mean"]
         gt_ply = scene.root / "points.ply"

@@ -21,6 +21,7 @@ leaves the previous file untouched. Reading a damaged file raises ``ValueError``
 
 from __future__ import annotations
 
+import errno
 import os
 import random
 from pathlib import Path
@@ -37,6 +38,7 @@ __all__ = [
     "capture_rng",
     "restore_rng",
     "REQUIRED_KEYS",
+    "write_failure",
 ]
 
 CHECKPOINT_FORMAT = "cvptools-train"
@@ -78,6 +80,22 @@ def restore_rng(state: dict) -> None:
     cuda = state.get("cuda") or []
     if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
         torch.cuda.set_rng_state_all(cuda)
+
+
+def write_failure(exc: RuntimeError, path: str | os.PathLike) -> OSError | None:
+    """The ``OSError`` meant by a failed write of ``torch.save`` to a path, or None.
+
+    ``torch.save`` given a file name writes through its C++ zip writer, which reports a
+    refused write (a full disk) as ``RuntimeError: [enforce fail at inline_container.cc]
+    ... unexpected pos`` or ``PytorchStreamWriter failed writing file``.
+    """
+    text = str(exc)
+    if not any(k in text for k in ("inline_container", "PytorchStreamWriter",
+                                   "unexpected pos", "file write failed")):
+        return None
+    reason = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+    return OSError(errno.EIO, f"{path}: writing the file failed ({reason[:120]}); is the disk "
+                              "full?", str(path))
 
 
 def _check_payload(payload, path: Path) -> dict:
@@ -128,9 +146,10 @@ def save_checkpoint(payload: dict, path: str | os.PathLike) -> None:
     payload = {"format": CHECKPOINT_FORMAT, "version": 1, **payload}
     _check_payload(payload, path)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-        with open(tmp, "rb+") as fh:  # flush to disk before the rename makes it visible
-            os.fsync(fh.fileno())
+        # Through a Python file, so a failed write (a full disk) is the OSError of write()
+        # rather than the zip writer's RuntimeError; atomic_path flushes it to disk.
+        with open(tmp, "wb") as fh:
+            torch.save(payload, fh)
         back = load_checkpoint(tmp)
         sd, sd_back = payload["state_dict"], back["state_dict"]
         if sd.keys() != sd_back.keys() or not all(

@@ -37,12 +37,14 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader, Dataset, default_collate
 
+from cvptools._atomic import remove_stale_temps
 from cvptools.losses import multilevel_depth_loss
 from cvptools.models.cvp import CVPMVSNet
 from cvptools.training.checkpoint import (
@@ -50,6 +52,7 @@ from cvptools.training.checkpoint import (
     load_checkpoint,
     restore_rng,
     save_checkpoint,
+    write_failure,
 )
 from cvptools.training.config import TrainConfig
 from cvptools.training.datasets import (
@@ -240,6 +243,7 @@ class Trainer:
         cfg, ctx = self.cfg, self.ctx
         if ctx.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            remove_stale_temps(self.out)  # temporaries of a killed run (last.pt, ...)
         barrier(ctx)
         if not self._custom_data:
             self.train_set, self.val_set = build_datasets(cfg, self.out)
@@ -272,6 +276,7 @@ class Trainer:
         self.best = math.inf
         self.extra = {"epoch_loss_sum": 0.0, "epoch_steps": 0, "skipped_steps": 0}
         self.last_val = None
+        self._resumed_before_step = False
         if self.payload is not None:
             p = self.payload
             try:
@@ -286,6 +291,10 @@ class Trainer:
             restore_rng(p["rng"])
             self.epoch, self.step = int(p["epoch"]), int(p["step"])
             self.global_step = int(p["global_step"])
+            # The run's optimiser stepped before the checkpoint, but the scheduler's order check
+            # only sees optimizer.step() calls of this process: a resume at an epoch's end
+            # steps the schedule first (see _end_epoch).
+            self._resumed_before_step = self.global_step > 0
             self.best = float(p.get("best", math.inf))
             self.extra.update(p.get("extra") or {})
             self.last_val = self.extra.get("last_val")
@@ -294,8 +303,10 @@ class Trainer:
             if cfg.init_weights:
                 self._load_init_weights(cfg.init_weights)
             torch.manual_seed(derive_seed(cfg.seed, 0x7A1))
+        # A fresh run starts its own metrics.csv (a run that died before its first checkpoint
+        # may have left one); a resumed run continues the file.
         self.logger = MetricsLogger(self.out, cfg.thresholds, enabled=ctx.is_main,
-                                    quiet=self.quiet)
+                                    quiet=self.quiet, fresh=self.resume_path is None)
         if self.resume_path is not None:
             self.logger.truncate(self.global_step, val_done=self.step == 0)
         elif ctx.is_main:
@@ -368,8 +379,14 @@ class Trainer:
         cfg = dataclasses.replace(self.net.config, precision="fp32")
         net = CVPMVSNet(cfg)
         net.load_state_dict(self.net.state_dict())
-        net.save(path, train_config=self.cfg.to_dict(), epochs=self.epoch,
-                 global_step=self.global_step)
+        try:
+            net.save(path, train_config=self.cfg.to_dict(), epochs=self.epoch,
+                     global_step=self.global_step)
+        except RuntimeError as exc:
+            failure = write_failure(exc, path)
+            if failure is None:
+                raise
+            raise failure from None
         return path
 
     # ------------------------------------------------------------------ steps
@@ -558,7 +575,13 @@ class Trainer:
             return False
         lr = self.opt.param_groups[0]["lr"]
         avg = self.extra["epoch_loss_sum"] / max(1, self.extra["epoch_steps"])
-        self.sched.step()
+        with warnings.catch_warnings():
+            if self._resumed_before_step:  # the one false alarm of a resume (see the resume above)
+                warnings.filterwarnings(
+                    "ignore", message=r"Detected call of `lr_scheduler.step\(\)`"
+                )
+            self.sched.step()
+        self._resumed_before_step = False
         self.epoch += 1
         self.step = 0
         names = [f"epoch_{self.epoch:03d}.pt"]

@@ -96,17 +96,21 @@ class MetricsLogger:
         thresholds: validation thresholds (columns ``within_<t>``).
         tensorboard: write ``OUT/tb`` event files when ``torch.utils.tensorboard`` imports.
         enabled: False on non-zero DDP ranks (nothing is written).
+        quiet: no note when TensorBoard is not importable.
+        fresh: start the file anew (a fresh run: rows an earlier run left are dropped);
+            False continues an existing file (a resumed run, after :meth:`truncate`).
     """
 
     def __init__(self, out_dir: str | os.PathLike, thresholds: Sequence[float],
-                 tensorboard: bool = True, enabled: bool = True, quiet: bool = False) -> None:
+                 tensorboard: bool = True, enabled: bool = True, quiet: bool = False,
+                 fresh: bool = False) -> None:
         self.path = Path(out_dir) / "metrics.csv"
         self.columns = csv_columns(thresholds)
         self.enabled = enabled
         self.writer = None
         if not enabled:
             return
-        if not self.path.is_file():
+        if fresh or not self.path.is_file():
             atomic_write_text(self.path, ",".join(self.columns) + "\n")
         if tensorboard:
             try:

@@ -6,7 +6,10 @@ reference ray bounds the depths the next level searches (docs/design.md section 
 numbers come from :func:`cvptools.geometry.epipolar_geometry`,
 :func:`cvptools.geometry.depth_at_source_pixel` and
 :func:`cvptools.geometry.residual_search_range`, evaluated for arbitrary (also sub-pixel)
-reference pixels through one-pixel crops of the reference camera.
+reference pixels through one-pixel crops of the reference camera. The dashed epipolar line is
+kornia's (``compute_correspond_epilines`` of the cameras' fundamental matrix, via
+:func:`cvptools.geometry.epipolar_lines`). Cameras may be :class:`~cvptools.geometry.Camera` or
+kornia ``PinholeCamera`` objects.
 """
 
 from __future__ import annotations
@@ -19,10 +22,11 @@ import torch
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from cvptools.geometry.camera import Camera, crop_intrinsics
+from cvptools.geometry.camera import Camera, CameraLike, as_camera, crop_intrinsics
 from cvptools.geometry.epipolar import (
     depth_at_source_pixel,
     epipolar_geometry,
+    epipolar_lines,
     residual_search_range,
 )
 from cvptools.layers.pyramid import downsample_image
@@ -60,6 +64,8 @@ class EpipolarSearch(NamedTuple):
         hypotheses: ``(N, M)`` residual hypothesis depths ``d + m (upper - lower) / M``,
             ``m = -M/2 .. M/2 - 1`` (``M = 0`` when not asked for).
         hypothesis_pixels: ``(N, M, 2)`` their projections in the source image.
+        line: ``(N, 3)`` the epipolar line ``(a, b, c)``, ``a u + b v + c = 0`` with
+            ``a^2 + b^2 = 1``, in the source image (kornia's ``compute_correspond_epilines``).
     """
 
     pixels: np.ndarray
@@ -72,6 +78,7 @@ class EpipolarSearch(NamedTuple):
     valid: np.ndarray
     hypotheses: np.ndarray
     hypothesis_pixels: np.ndarray
+    line: np.ndarray
 
     @property
     def span(self) -> np.ndarray:
@@ -114,8 +121,8 @@ def _depths_for(depth, pixels: np.ndarray, ref: Camera) -> np.ndarray:
 def epipolar_search(
     pixels: ArrayLike | Sequence[float],
     depth: ArrayLike | float,
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     pixel_radius: float = 2.0,
     num_hypotheses: int = 0,
 ) -> EpipolarSearch:
@@ -125,7 +132,8 @@ def epipolar_search(
         pixels: ``(u, v)`` or ``(N, 2)`` reference pixel coordinates (sub-pixel allowed).
         depth: a scalar, ``(N,)`` depths, or the reference depth map ``(H, W)`` (read at
             the nearest pixel), in the scene unit.
-        ref: the reference camera (batch shape ``()`` or ``(1,)``).
+        ref: the reference camera (batch shape ``()`` or ``(1,)``; ``Camera`` or kornia
+            ``PinholeCamera``).
         src: the source camera (same level as ``ref``).
         pixel_radius: ``r`` in source pixels (2 in the paper).
         num_hypotheses: ``M`` residual hypotheses to place in the range (0 = none).
@@ -133,8 +141,8 @@ def epipolar_search(
     Returns:
         :class:`EpipolarSearch` (numpy arrays).
     """
-    ref = as_batched_camera(ref, "ref")
-    src = as_batched_camera(src, "src")
+    ref = as_batched_camera(as_camera(ref, "ref"), "ref")
+    src = as_batched_camera(as_camera(src, "src"), "src")
     p = _pixels_array(pixels)
     d = _depths_for(depth, p, ref)
     n = len(p)
@@ -167,12 +175,14 @@ def epipolar_search(
         hyp = torch.zeros(n, 0, dtype=dtype)
         hyp_pix = torch.zeros(n, 0, 2, dtype=dtype)
 
+    line = epipolar_lines(pt[None], ref, src)[0]
+
     def np_(t: torch.Tensor) -> np.ndarray:
         return t.detach().cpu().numpy()
 
     return EpipolarSearch(
         p, d, np_(proj), np_(e), np_(seg), np_(lo[:, 0, 0]), np_(hi[:, 0, 0]),
-        np_(valid), np_(hyp), np_(hyp_pix),
+        np_(valid), np_(hyp), np_(hyp_pix), np_(line),
     )
 
 
@@ -214,8 +224,8 @@ def plot_epipolar_search(
     src_image: ArrayLike,
     pixels: ArrayLike | Sequence[float],
     depth: ArrayLike | float,
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     pixel_radius: float = 2.0,
     ax: Sequence[Axes] | None = None,
     num_hypotheses: int = 0,
@@ -225,7 +235,8 @@ def plot_epipolar_search(
     """Draw reference pixels and, in the source image, their epipolar search segments.
 
     On the reference image: a cross at each pixel. On the source image, per pixel: the
-    epipolar line (dashed, clipped to the image; ``gid="epipolar_line"``), the projection of
+    epipolar line (dashed, kornia's epiline clipped to the image; ``gid="epipolar_line"``),
+    the projection of
     the pixel's 3D point (``gid="projection"``), the segment ``projection ± r`` px along the
     line that defines the residual range (``gid="search_segment"``, its two points are the
     near and far end) and, with ``num_hypotheses``, the projections of the residual
@@ -236,7 +247,8 @@ def plot_epipolar_search(
         src_image: the source image at the size of ``src``.
         pixels: ``(u, v)`` or ``(N, 2)`` reference pixels.
         depth: scalar, ``(N,)`` depths or the ``(H, W)`` reference depth map (scene unit).
-        ref: reference camera (batch shape ``()`` or ``(1,)``) at the images' level.
+        ref: reference camera (batch shape ``()`` or ``(1,)``) at the images' level,
+            ``Camera`` or kornia ``PinholeCamera``.
         src: source camera.
         pixel_radius: ``r`` in source pixels.
         ax: two axes ``(reference, source)`` to draw into (a new 1x2 figure when omitted).
@@ -250,7 +262,8 @@ def plot_epipolar_search(
     """
     ref_img = as_image(ref_image, "ref_image")
     src_img = as_image(src_image, "src_image")
-    ref_b, src_b = as_batched_camera(ref, "ref"), as_batched_camera(src, "src")
+    ref_b = as_batched_camera(as_camera(ref, "ref"), "ref")
+    src_b = as_batched_camera(as_camera(src, "src"), "src")
     for name, img, cam in (("ref_image", ref_img, ref_b), ("src_image", src_img, src_b)):
         if img.shape[:2] != (cam.height, cam.width):
             raise ValueError(
@@ -269,7 +282,10 @@ def plot_epipolar_search(
     for i in range(len(res.pixels)):
         c = _colour(i)
         ax_ref.plot(*res.pixels[i], "+", color=c, ms=12, mew=2, gid="reference_pixel")
-        line = clip_line(res.projection[i], res.direction[i], src_b.height, src_b.width)
+        la, lb, lc = res.line[i]
+        # The line's foot point from the origin and its direction (b, -a).
+        line = clip_line(np.array([-la * lc, -lb * lc]), np.array([lb, -la]), src_b.height,
+                         src_b.width)
         if line is not None and np.isfinite(line).all():
             ax_src.plot(line[:, 0], line[:, 1], "--", color=c, lw=0.8, gid="epipolar_line",
                         label="epipolar line" if i == 0 else None)
@@ -317,8 +333,8 @@ def plot_epipolar_search_pyramid(
     src_image: ArrayLike,
     pixels: ArrayLike | Sequence[float],
     depth: ArrayLike | float,
-    ref: Camera,
-    src: Camera,
+    ref: CameraLike,
+    src: CameraLike,
     levels: int,
     pixel_radius: float = 2.0,
     num_hypotheses: int = 0,
@@ -338,7 +354,9 @@ def plot_epipolar_search_pyramid(
         src_image: level-0 source image.
         pixels: level-0 reference pixels ``(u, v)`` or ``(N, 2)``.
         depth: scalar, ``(N,)`` or the level-0 depth map ``(H, W)``.
-        ref: level-0 reference camera.
+        ref: level-0 reference camera (``Camera`` or kornia ``PinholeCamera``; the levels are
+            made with :meth:`Camera.scale`, not kornia's ``PinholeCamera.scale``, kornia issue
+            4263).
         src: level-0 source camera.
         levels: number of levels ``L + 1`` (``H``, ``W`` divisible by ``2^(levels-1)``).
         pixel_radius: ``r`` in source px at each level.
@@ -350,7 +368,8 @@ def plot_epipolar_search_pyramid(
         The figure with ``levels`` rows of (reference, source) axes; row ``i`` shows level
         ``levels - 1 - i``.
     """
-    ref_b, src_b = as_batched_camera(ref, "ref"), as_batched_camera(src, "src")
+    ref_b = as_batched_camera(as_camera(ref, "ref"), "ref")
+    src_b = as_batched_camera(as_camera(src, "src"), "src")
     p0 = _pixels_array(pixels)
     d0 = _depths_for(depth, p0, ref_b)
     ref_imgs = _image_levels(as_image(ref_image, "ref_image"), levels)

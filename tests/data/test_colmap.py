@@ -327,3 +327,90 @@ def test_cli(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "nope" in lines[0] and lines[0].startswith("cvptools colmap2mvs")
+
+
+# ---------------------------------------------------------------------------------- bad input
+def _text_model(folder, points="3 0 0 1 255 0 0 0.1 1 0\n"):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "cameras.txt").write_text("1 PINHOLE 40 32 50 52 20 16\n")
+    (folder / "images.txt").write_text("1 1 0 0 0 0 0 5 1 a.png\n10.5 12.5 3\n")
+    (folder / "points3D.txt").write_text("# points\n" + points)
+    return folder
+
+
+@pytest.mark.parametrize("line,needle", [
+    ("3 0 0 1 300 0 0 0.1 1 0", "colour 300 out of range"),
+    ("3 0 0 1 -1 0 0 0.1 1 0", "colour -1 out of range"),
+    ("3 0 0 1 1 2 3 0.1 9223372036854775808 0", "track entry 9223372036854775808 out of range"),
+    ("3 0 0 1 1 2 3 0.1 1 -5", "track entry -5 out of range"),
+    ("-3 0 0 1 1 2 3 0.1 1 0", "point id -3 out of range"),
+    ("3 0 0 1 1 2 3 0.1 1 0\n3 0 0 2 1 2 3 0.1 1 0", "point 3 appears twice"),
+])
+def test_text_values_out_of_range_name_file_and_line(tmp_path, line, needle):
+    folder = _text_model(tmp_path / "m", line + "\n")
+    with pytest.raises(ValueError) as info:
+        read_colmap_model(folder)
+    msg = str(info.value)
+    assert "points3D.txt:" in msg and needle in msg, msg
+
+
+def test_binary_count_beyond_the_file_names_the_byte(tmp_path):
+    model, *_ = make_model()
+    write_colmap_model(tmp_path, model, binary=True)
+    data = bytearray((tmp_path / "points3D.bin").read_bytes())
+    data[:8] = struct.pack("<Q", 2**64 - 1)
+    (tmp_path / "points3D.bin").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"points3D\.bin: truncated .* points announced.* at "
+                                         r"byte 0"):
+        read_colmap_model(tmp_path)
+
+
+def _convert_broken(tmp_path, change, **kwargs):
+    """Convert ``make_model()`` after ``change(model)``; returns the ValueError's message."""
+    model, *_ = make_model()
+    change(model)
+    write_colmap_model(tmp_path / "sparse", model, binary=False)
+    write_images(tmp_path / "imgs")
+    (tmp_path / "secret.png").write_bytes((tmp_path / "imgs" / "img_00.png").read_bytes())
+    with pytest.raises(ValueError) as info:
+        colmap_to_mvsnet(tmp_path / "sparse", tmp_path / "imgs", tmp_path / "out", **kwargs)
+    assert not (tmp_path / "out").exists(), sorted((tmp_path / "out").rglob("*"))
+    return str(info.value)
+
+
+def _set(attr_path, value):
+    def change(model):
+        kind, key, name = attr_path
+        obj = getattr(model, kind)[key]
+        arr = np.array(getattr(obj, name), dtype=np.float64)
+        arr[0] = value
+        setattr(obj, name, arr)
+    return change
+
+
+BAD_CONVERSIONS = {
+    "num_depth_0": (lambda m: None, {"num_depth": 0}, "num_depth must be an int >= 1"),
+    "relax_nan": (lambda m: None, {"relax": float("nan")}, "relax must be in [0, 1)"),
+    "num_src_0": (lambda m: None, {"num_src": 0}, "num_src must be an int >= 1"),
+    "fx_zero": (_set(("cameras", 10, "params"), 0.0), {}, "camera 10: focal lengths fx=0"),
+    "fx_negative": (_set(("cameras", 10, "params"), -50.0), {}, "fx=-50"),
+    "f_nan": (_set(("cameras", 11, "params"), np.nan), {}, "camera 11: parameters"),
+    "tvec_nan": (_set(("images", 100, "tvec"), np.nan), {}, "image img_00.png: tvec"),
+    "qvec_zero": (lambda m: setattr(m.images[100], "qvec", np.zeros(4)), {},
+                  "image img_00.png: qvec"),
+    "parent_name": (lambda m: setattr(m.images[100], "name", "../secret.png"), {},
+                    "'../secret.png' points outside the image folder"),
+    "absolute_name": (lambda m: None, {}, "points outside the image folder"),
+    "duplicate_name": (lambda m: setattr(m.images[99], "name", "./img_00.png"), {},
+                       "name the same file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CONVERSIONS))
+def test_conversion_validates_everything_before_writing(tmp_path, case):
+    change, kwargs, needle = BAD_CONVERSIONS[case]
+    if case == "absolute_name":
+        def change(m):
+            m.images[100].name = str(tmp_path / "secret.png")
+    msg = _convert_broken(tmp_path, change, **kwargs)
+    assert needle in msg, msg

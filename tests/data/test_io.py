@@ -194,9 +194,9 @@ def test_cam_errors_name_file_and_line(tmp_path):
     p.write_text(CAM_HEAD.replace("0.0 0.0 0.0 1.0", "0.0 0.0 0.5 1.0") + "425 2.5\n")
     with pytest.raises(ValueError, match=r"row\.txt.*last row"):
         read_cam_txt(p)
-    p = tmp_path / "singular.txt"
+    p = tmp_path / "zerofx.txt"
     p.write_text(CAM_HEAD.replace("2892.33 0 823.206", "0 0 823.206") + "425 2.5\n")
-    with pytest.raises(ValueError, match=r"singular\.txt.*singular"):
+    with pytest.raises(ValueError, match=r"zerofx\.txt:8: intrinsic matrix: focal length fx"):
         read_cam_txt(p)
     with pytest.raises(FileNotFoundError):
         read_cam_txt(tmp_path / "nope.txt")
@@ -328,3 +328,179 @@ def test_failed_overwrite_keeps_old_file(tmp_path, monkeypatch):
         write_pair_txt(p, {0: [(1, 2.0)], 1: [(0, 2.0)]})
     assert p.read_bytes() == before
     assert [q.name for q in tmp_path.iterdir()] == ["pair.txt"]
+
+
+# ---------------------------------------------------------------------------------- cameras
+def _broken_head(kind: str) -> str:
+    """CAM_HEAD with one defect the reader must refuse."""
+    E, K = E_TRUE.copy(), K_TRUE.copy()
+    if kind == "zero_rotation":
+        E[:3, :3] = 0
+    elif kind == "scaled_rotation":
+        E[:3, :3] *= 2
+    elif kind == "reflection":
+        E[:3, 2] *= -1
+    elif kind == "shear":
+        E[0, 1] += 0.05
+    elif kind == "negative_fx":
+        K[0, 0] *= -1
+    elif kind == "negative_fy":
+        K[1, 1] *= -1
+    elif kind == "singular_k":
+        K[0, 1], K[1, 0] = K[0, 0], K[1, 1]  # rows (fx, fx, .) and (fy, fy, .): det 0
+    elif kind == "nan_translation":
+        E[1, 3] = np.nan
+    elif kind == "k_last_row":
+        K[2, 0] = 0.01
+    rows = lambda m: "\n".join(" ".join(repr(float(v)) for v in r) for r in m)  # noqa: E731
+    return f"extrinsic\n{rows(E)}\n\nintrinsic\n{rows(K)}\n\n"
+
+
+BROKEN = {
+    "zero_rotation": r":2: extrinsic matrix: rotation block .*not orthonormal",
+    "scaled_rotation": r":2: extrinsic matrix: rotation block .*not orthonormal",
+    "shear": r":2: extrinsic matrix: rotation block .*not orthonormal",
+    "reflection": r":2: extrinsic matrix: rotation block .*det -1.*reflection",
+    "negative_fx": r":8: intrinsic matrix: focal length fx = K\[0, 0\] = -2892.33 must be > 0",
+    "negative_fy": r":8: intrinsic matrix: focal length fy = K\[1, 1\] = -2883.18 must be > 0",
+    "singular_k": r":8: intrinsic matrix: singular",
+    "nan_translation": r":2: extrinsic matrix: non-finite",
+    "k_last_row": r":8: intrinsic matrix: last row must be \(0, 0, 1\)",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BROKEN))
+def test_cam_broken_camera_is_refused_naming_file_and_line(tmp_path, kind):
+    p = tmp_path / "cam.txt"
+    p.write_text(_broken_head(kind) + "425 2.5\n")
+    with pytest.raises(ValueError, match=r"cam\.txt" + BROKEN[kind]):
+        read_cam_txt(p)
+
+
+@pytest.mark.parametrize("kind", sorted(BROKEN))
+def test_write_cam_refuses_broken_camera_before_writing(tmp_path, kind):
+    text = _broken_head(kind)
+    lines = text.split("\n")
+    E = np.array([[float(v) for v in r.split()] for r in lines[1:5]])
+    K = np.array([[float(v) for v in r.split()] for r in lines[7:10]])
+    with pytest.raises(ValueError, match=BROKEN[kind].split(": ", 1)[1].replace(" matrix", "s")):
+        write_cam_txt(tmp_path / "c.txt", K, E, 425.0, 2.5)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError):  # torch float32 too
+        write_cam_txt(tmp_path / "c.txt", torch.from_numpy(K).float(),
+                      torch.from_numpy(E).float(), 425.0, 2.5)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cam_rotation_tolerance_accepts_printed_and_float32_matrices(tmp_path):
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    E = np.eye(4)
+    E[:3, :3] = np.round(R, 4)  # 4 printed digits: |R R^T - I| ~ 1e-4
+    E[:3, 3] = [1.0, -2.0, 300.0]
+    write_cam_txt(tmp_path / "a.txt", K_TRUE, E, 1.0, 0.5)
+    np.testing.assert_array_equal(read_cam_txt(tmp_path / "a.txt").extrinsics, E)
+    write_cam_txt(tmp_path / "b.txt", torch.from_numpy(K_TRUE).float(),
+                  torch.from_numpy(E).float(), 1.0, 0.5)
+    read_cam_txt(tmp_path / "b.txt")
+    E[:3, :3] = R * 1.01  # 2% off: refused
+    with pytest.raises(ValueError, match="orthonormal"):
+        write_cam_txt(tmp_path / "c.txt", K_TRUE, E, 1.0, 0.5)
+
+
+def test_cam_num_depth_is_bounded(tmp_path):
+    with pytest.raises(ValueError, match=r"huge\.txt:12: num_depth must be an integer in "
+                                         r"\[1, 1000000\], got 1e\+12"):
+        read_cam_txt(_cam(tmp_path, "425 2.5 1e12", "huge.txt"))
+    assert read_cam_txt(_cam(tmp_path, "425 2.5 1000000", "max.txt")).num_depth == 1_000_000
+    with pytest.raises(ValueError, match=r"num_depth must be an integer in \[1, 1000000\]"):
+        read_cam_txt(_cam(tmp_path, "425 2.5"), num_depth=10**7)
+    with pytest.raises(ValueError, match="num_depth"):
+        write_cam_txt(tmp_path / "w.txt", K_TRUE, E_TRUE, 425.0, 2.5, num_depth=2_000_000)
+    with pytest.raises(ValueError, match="exceeds 1000000"):
+        write_cam_txt(tmp_path / "w.txt", K_TRUE, E_TRUE, 1.0, 1e-9, depth_max=10.0)
+    with pytest.raises(ValueError, match="pass depth_max"):
+        write_cam_txt(tmp_path / "w.txt", K_TRUE, E_TRUE, 1.0, 1e307)  # 192 planes: inf
+    assert not (tmp_path / "w.txt").exists()
+
+
+# ---------------------------------------------------------------------------------- scores
+@pytest.mark.parametrize("score", ["nan", "inf", "-inf", "-1.5", "-0.001"])
+def test_pair_bad_score_names_file_and_line(tmp_path, score):
+    p = tmp_path / "pair.txt"
+    p.write_text(PAIR.replace("2 0 10.5 2 1.0", f"2 0 10.5 2 {score}"))
+    with pytest.raises(ValueError, match=rf"pair\.txt:5: score {score} of source 2 of view 1 "
+                                         "must be finite and >= 0"):
+        read_pair_txt(p)
+
+
+def test_pair_zero_score_and_long_ids(tmp_path):
+    p = tmp_path / "pair.txt"
+    p.write_text(PAIR.replace("2 0 10.5 2 1.0", "2 0 10.5 2 0"))
+    assert read_pair_txt(p)[1] == [(0, 10.5), (2, 0.0)]
+    p.write_text(PAIR.replace("\n1\n", "\n" + "1" * 5000 + "\n", 1))
+    with pytest.raises(ValueError, match=r"pair\.txt:4: reference id 1111.*digits"):
+        read_pair_txt(p)
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        write_pair_txt(tmp_path / "w.txt", {0: [(1, -1.0)], 1: [(0, 1.0)]})
+    assert not (tmp_path / "w.txt").exists()
+
+
+# ---------------------------------------------------------------------------------- sizes
+def test_size_messages_are_width_x_height(tmp_path):
+    p = tmp_path / "t.pfm"
+    p.write_bytes(b"Pf\n640 480\n-1\n" + b"\0" * 16)
+    with pytest.raises(ValueError, match=r"t\.pfm: truncated .* 640x480 \(width x height\)"):
+        read_pfm(p)
+    p.write_bytes(b"Pf\n640 0\n-1\n" + b"\0" * 16)
+    with pytest.raises(ValueError, match=r"t\.pfm: .*size 640x0 \(width x height\)"):
+        read_pfm(p)
+    p.write_bytes(b"Pf\n6_4 2\n-1\n" + b"\0" * 64)  # int() would accept the underscore
+    with pytest.raises(ValueError, match=r"t\.pfm: .*not two integers"):
+        read_pfm(p)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG signature, an IHDR chunk (8-bit RGB) and IEND: a header without pixel data."""
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")
+def test_image_huge_header_refused_before_decoding(tmp_path):
+    import tracemalloc
+
+    p = tmp_path / "huge.png"
+    p.write_bytes(_png_header(12000, 10000))  # 120 M px, Pillow only warns at this size
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=r"huge\.png: image header announces 12000x10000 "
+                                             r"\(width x height\)"):
+            read_image(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 2**20
+
+
+@pytest.mark.timeout(30)
+def test_long_malformed_numbers_are_refused_quickly(tmp_path):
+    import time
+
+    junk = "1" * 100_000 + "x"  # a backtracking number pattern takes minutes on this
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"long\.txt:12: '1111.* is not a number"):
+        read_cam_txt(_cam(tmp_path, f"425 {junk}", "long.txt"))
+    p = tmp_path / "pair.txt"
+    p.write_text(PAIR.replace("2 0 10.5 2 1.0", f"2 0 10.5 2 {junk}"))
+    with pytest.raises(ValueError, match=r"pair\.txt:5: score '1111.*' is not a number"):
+        read_pair_txt(p)
+    assert time.perf_counter() - t0 < 2.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cvptools.data.ply import read_ply_points, write_ply_points
+from cvptools.data.ply import PlyWriter, read_ply, read_ply_points, write_ply, write_ply_points
 
 
 def test_round_trip_binary(tmp_path):
@@ -24,7 +24,9 @@ def test_round_trip_binary(tmp_path):
     np.testing.assert_array_equal(n, nrm)
     # The header is the documented one: x y z, nx ny nz float, red green blue uchar.
     head = path.read_bytes().split(b"end_header\n")[0].decode()
-    assert "format binary_little_endian 1.0" in head and "element vertex 257" in head
+    assert "format binary_little_endian 1.0" in head
+    # The count has a fixed width (the streaming writer patches it when it closes).
+    assert "element vertex 0000000257" in head
     props = [ln.split()[1:] for ln in head.splitlines() if ln.startswith("property")]
     assert props == [["float", "x"], ["float", "y"], ["float", "z"], ["float", "nx"],
                      ["float", "ny"], ["float", "nz"], ["uchar", "red"], ["uchar", "green"],
@@ -84,3 +86,97 @@ def test_errors(tmp_path):
     with pytest.raises(ValueError, match="finite"):
         write_ply_points(tmp_path / "w.ply", np.full((1, 3), np.nan))
     assert not (tmp_path / "w.ply").exists()
+
+
+HEAD = "ply\nformat {fmt} 1.0\nelement vertex {n}\n{props}end_header\n"
+XYZ = "property float x\nproperty float y\nproperty float z\n"
+
+
+def _ply(tmp_path, name, data, n=1, props=XYZ, fmt="ascii") -> object:
+    path = tmp_path / name
+    head = HEAD.format(fmt=fmt, n=n, props=props).encode()
+    path.write_bytes(head + (data.encode() if isinstance(data, str) else data))
+    return path
+
+
+# Broken files and the message each must give (file named in every one).
+BROKEN = {
+    "truncated_header": (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nprop",
+                         "truncated PLY header"),
+    "nameless_property": (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float\n"
+                          b"end_header\n0\n", "malformed property line"),
+    "no_type_property": (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty\n"
+                         b"end_header\n0\n", "malformed property line"),
+    "huge_count": (HEAD.format(fmt="binary_little_endian", n=10**12, props=XYZ).encode()
+                   + b"\0" * 24, "10000000000 vertices announced"[:10]),
+    "huge_ascii_count": (HEAD.format(fmt="ascii", n=10**12, props=XYZ).encode() + b"0 0 0\n",
+                         "truncated PLY"),
+    "negative_count": (HEAD.format(fmt="ascii", n=-3, props=XYZ).encode() + b"0 0 0\n",
+                       "malformed element line"),
+    "bad_ascii_value": (HEAD.format(fmt="ascii", n=2, props=XYZ).encode()
+                        + b"0.0 0.0 0.0\n1 zwei 3\n", ":9: property 'y': 'zwei' is not a number"),
+    "short_ascii_row": (HEAD.format(fmt="ascii", n=2, props=XYZ).encode()
+                        + b"0.0 0.0 0.0\n1.00 2.00\n",
+                        ":9: vertex row has 2 values"),
+    "duplicate_property": (HEAD.format(fmt="ascii", n=1, props=XYZ + "property float x\n")
+                           .encode() + b"0 0 0 0\n", "vertex property 'x' declared twice"),
+    "uchar_out_of_range": (HEAD.format(fmt="ascii", n=1, props=XYZ + "property uchar red\n"
+                           "property uchar green\nproperty uchar blue\n").encode()
+                           + b"0 0 0 300 0 0\n", "'300' is out of range"),
+    "no_format": (b"ply\nelement vertex 0\nproperty float x\nproperty float y\n"
+                  b"property float z\nend_header\n", "no format line"),
+    "unknown_format": (b"ply\nformat binary_middle_endian 1.0\nend_header\n",
+                       "unsupported PLY format line"),
+    "non_ascii_header": ("ply\nformat ascii 1.0\ncomment \u00e9\nend_header\n".encode(),
+                         "not ASCII"),
+    "missing_z": (b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
+                  b"property float y\nend_header\n", "'z' missing"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_broken_files_raise_value_errors_naming_the_file(tmp_path, case):
+    data, needle = BROKEN[case]
+    path = tmp_path / f"{case}.ply"
+    path.write_bytes(data)
+    for reader in (read_ply, read_ply_points):
+        with pytest.raises(ValueError) as info:
+            reader(path)
+        msg = str(info.value)
+        assert str(path) in msg and needle in msg, msg
+
+
+def test_float_colours_read_back_as_floats(tmp_path):
+    path = _ply(tmp_path, "f.ply", "1 2 3 0.5 0.25 1.0\n", props=XYZ + "property float red\n"
+                "property float green\nproperty float blue\n")
+    cloud = read_ply(path)
+    assert cloud["rgb"].dtype.kind == "f"
+    np.testing.assert_array_equal(cloud["rgb"], [[0.5, 0.25, 1.0]])
+    _, c, _ = read_ply_points(path)
+    np.testing.assert_array_equal(c, [[0.5, 0.25, 1.0]])
+
+
+def test_streaming_writer_round_trip_and_failure_leaves_nothing(tmp_path):
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(10, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, size=(10, 3)).astype(np.uint8)
+    with PlyWriter(tmp_path / "s.ply", normals=False, colors=True) as w:
+        w.write(xyz[:4], rgb[:4])
+        w.write(xyz[4:], rgb[4:])
+    cloud = read_ply(tmp_path / "s.ply")
+    np.testing.assert_array_equal(cloud["xyz"], xyz.astype(np.float64))
+    np.testing.assert_array_equal(cloud["rgb"], rgb)
+    with pytest.raises(RuntimeError), PlyWriter(tmp_path / "t.ply") as w:
+        w.write(xyz)
+        raise RuntimeError("boom")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.ply"]
+    with pytest.raises(ValueError, match="colors has 2 rows"):
+        write_ply(tmp_path / "u.ply", xyz, rgb[:2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.ply"]
+
+
+def test_folder_instead_of_file(tmp_path):
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        write_ply(tmp_path, np.zeros((1, 3)))
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        read_ply(tmp_path)

@@ -475,3 +475,19 @@ def test_look_at_puts_the_target_on_the_axis_and_down_at_plus_y():
     torch.testing.assert_close(cam_t, torch.tensor([0.0, 0.0, float((t - c).norm())],
                                                    dtype=torch.float64))
     assert float((R @ down)[1]) > 0 and abs(float((R @ down)[0])) < 1e-12
+
+
+# ---------------------------------------------------------------- kornia interop
+def test_from_kornia_from_parameters_camera():
+    """A camera built with kornia's own constructor converts to the same K, pose and size."""
+    dt = torch.float64
+    k = PinholeCamera.from_parameters(
+        fx=100.0, fy=110.0, cx=31.5, cy=23.5, height=48, width=64, tx=1.0, ty=2.0, tz=3.0,
+        batch_size=2, device="cpu", dtype=dt,
+    )
+    cam = Camera.from_kornia(k)
+    assert cam.batch_shape == (2,) and cam.image_size == (48, 64)
+    K = torch.tensor([[100.0, 0, 31.5], [0, 110.0, 23.5], [0, 0, 1]], dtype=dt)
+    assert torch.equal(cam.intrinsics, K.expand(2, 3, 3))
+    assert torch.equal(cam.translation, torch.tensor([1.0, 2.0, 3.0], dtype=dt).expand(2, 3))
+    assert torch.equal(cam.to_kornia().intrinsics, k.intrinsics)

@@ -283,3 +283,23 @@ def test_bad_srcs(pair, make_rig):
         residual_search_range(depth, ref, other.view(1))
     with pytest.raises(ValueError, match="srcs"):
         residual_search_range(depth, ref, Camera.stack([cams, cams], dim=0))
+
+
+# ---------------------------------------------------------------- kornia cameras
+@pytest.mark.parametrize("reduction", ["mean", "min", "max"])
+def test_kornia_cameras_give_identical_ranges(make_rig, reduction):
+    cams, _ = make_rig(21, views=3, batch=2, height=12, width=16)
+    ref, srcs = cams.view(0), cams[:, 1:]
+    depth = _random_depth(21, (2, 12, 16)).to(torch.float64)
+    ours = residual_search_range(depth, ref, srcs, reduction=reduction)
+    theirs = residual_search_range(
+        depth, ref.to_kornia(), [cams.view(1).to_kornia(), cams.view(2).to_kornia()],
+        reduction=reduction,
+    )
+    for a, b in zip(ours, theirs):
+        assert torch.equal(a, b)
+    geo = epipolar_geometry(depth, ref.to_kornia(), cams.view(1).to_kornia())
+    for a, b in zip(geo, epipolar_geometry(depth, ref, cams.view(1))):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="^ref must be"):
+        epipolar_geometry(depth, ref.intrinsics, cams.view(1))

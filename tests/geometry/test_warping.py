@@ -343,3 +343,20 @@ def test_camera_pair_device_check_names_the_camera(pair):
     with pytest.raises(ValueError, match="src"):
         check_same_device(("ref", ref.intrinsics), ("src", torch.empty(2, 3, 3, device="meta")))
     check_same_device(("ref", ref.intrinsics), ("src", ref.extrinsics))  # same device: fine
+
+
+# ---------------------------------------------------------------- kornia cameras
+def test_kornia_cameras_give_identical_warps(make_rig):
+    cams, _ = make_rig(31, views=2, batch=2, height=10, width=12)
+    ref, src = cams.view(0), cams.view(1)
+    g = torch.Generator().manual_seed(31)
+    feats = torch.rand(2, 3, 10, 12, generator=g, dtype=torch.float64)
+    for hyp in (torch.tensor([[500.0, 700.0], [600.0, 650.0]], dtype=torch.float64),
+                500 + 300 * torch.rand(2, 3, 10, 12, generator=g, dtype=torch.float64)):
+        ours = warp_to_reference(feats, ref, src, hyp)
+        theirs = warp_to_reference(feats, ref.to_kornia(), src.to_kornia(), hyp)
+        assert torch.equal(ours[0], theirs[0]) and torch.equal(ours[1], theirs[1])
+        pix = project_reference_rays(ref.to_kornia(), src, hyp)
+        assert torch.equal(pix[0], project_reference_rays(ref, src, hyp)[0])
+    with pytest.raises(ValueError, match="^ref must be a cvptools.geometry.Camera or a kornia"):
+        warp_to_reference(feats, "ref", src, hyp)

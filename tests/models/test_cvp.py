@@ -90,6 +90,12 @@ def test_bad_inputs_name_the_argument():
         ("depth_max", torch.tensor([float("nan")]), "depth_max"),
         ("depth_max", torch.tensor([6.0]), "depth_max"),
         ("depth_max", torch.tensor(13.0), "depth_max"),
+        ("images", s["images"][:0], r"B >= 1"),
+        ("images", s["images"] * 255, r"images must be RGB in \[0, 1\].*divide by 255"),
+        ("extrinsics", s["extrinsics"] * torch.tensor([0.0, 0, 0, 1])[:, None],
+         r"extrinsics \(batch 0, view 0\): rotation block"),
+        ("intrinsics", s["intrinsics"] * torch.tensor([-1.0, 1, 1])[:, None],
+         r"intrinsics \(batch 0, view 0\): focal length fx"),
     ]
     for key, value, word in cases:
         with pytest.raises(ValueError, match=word):

@@ -15,7 +15,7 @@ import pytest
 from scipy.io import savemat
 
 from cvptools.cli import main
-from cvptools.pipeline._ply import write_ply
+from cvptools.data.ply import write_ply
 from cvptools.pipeline.evaluate import DTU_PATTERNS, evaluate_dtu
 
 SHIFT = {"scan1.ply": 0.1, "mvsnet001_l3.ply": 0.3}

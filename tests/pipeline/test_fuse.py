@@ -10,8 +10,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from cvptools.data.io import read_cam_txt, read_image, read_pfm, write_cam_txt, write_image
+from cvptools.data.ply import read_ply
 from cvptools.geometry.camera import Camera, scale_intrinsics
-from cvptools.pipeline._ply import read_ply
 from cvptools.pipeline.evaluate import BoxMask, point_cloud_metrics
 from cvptools.pipeline.fuse import (
     FuseSettings,

@@ -24,6 +24,7 @@ from cvptools.pipeline.infer import (
     infer_scene,
     load_model,
     plan_input,
+    view_finished,
     view_paths,
 )
 
@@ -360,3 +361,73 @@ def test_load_model_returns_a_new_network_with_the_overrides(random_checkpoint):
     # Loading twice with other overrides leaves the first network as it was.
     other = load_model(random_checkpoint, planes=8)
     assert net.config.coarse_planes == 16 and other.config.coarse_planes == 8
+
+
+def _damage(path: Path, how: str) -> None:
+    if how == "empty":
+        path.write_bytes(b"")
+    elif how == "truncated":
+        path.write_bytes(path.read_bytes()[:-7])
+    elif how == "header_only":
+        path.write_bytes(path.read_bytes()[:20])
+    else:  # wrong size in the header, right number of bytes for it
+        read = read_pfm(path)
+        from cvptools.data.io import write_pfm
+
+        write_pfm(path, read[:-1])
+
+
+@pytest.mark.parametrize("which,how", [("depth", "empty"), ("confidence", "truncated"),
+                                       ("depth", "header_only"), ("confidence", "other_size")])
+def test_resume_recomputes_a_view_whose_pfm_is_not_whole(scene3, random_checkpoint, tmp_path,
+                                                         how, which):
+    net = load_model(random_checkpoint, planes=8)
+    settings = InferSettings(num_views=2, size=(64, 80), progress=False,
+                             weights_name=str(random_checkpoint))
+    infer_scene(scene3, tmp_path, net, settings)
+    out = tmp_path / scene3.name
+    paths = view_paths(out, 1)
+    want = read_pfm(paths[which])
+    _damage(paths[which], how)
+    assert not view_finished(out, 1, (64, 80))
+    r = infer_scene(scene3, tmp_path, net, settings)
+    assert r.computed == [1] and sorted(r.skipped) == [0, 2]
+    np.testing.assert_array_equal(read_pfm(paths[which]), want)
+    assert view_finished(out, 1, (64, 80))
+
+
+def test_resume_rewrites_a_damaged_image_of_a_finished_view(scene3, random_checkpoint,
+                                                            tmp_path):
+    net = load_model(random_checkpoint, planes=8)
+    settings = InferSettings(num_views=2, size=(64, 80), progress=False,
+                             weights_name=str(random_checkpoint))
+    infer_scene(scene3, tmp_path, net, settings)
+    paths = view_paths(tmp_path / scene3.name, 2)
+    image, cam = paths["image"].read_bytes(), paths["cam"].read_bytes()
+    paths["image"].write_bytes(image[: len(image) // 2])
+    paths["cam"].write_bytes(b"")
+    r = infer_scene(scene3, tmp_path, net, settings)
+    assert r.computed == [] and sorted(r.skipped) == [0, 1, 2]
+    assert paths["image"].read_bytes() == image and paths["cam"].read_bytes() == cam
+
+
+def test_start_removes_temporaries_of_dead_runs_only(scene3, random_checkpoint, tmp_path):
+    import os
+    import subprocess
+
+    from cvptools._atomic import temp_path
+
+    out = tmp_path / scene3.name
+    proc = subprocess.Popen(["true"])  # a process that has exited: its pid is dead
+    proc.wait()
+    stale = temp_path(out / "depth_est" / "00000005.pfm")
+    stale = stale.with_name(stale.name.replace(f".{os.getpid()}-", f".{proc.pid}-"))
+    live = temp_path(out / "confidence" / "00000005.pfm")  # this process: alive
+    foreign = out / "depth_est" / ".notes.tmp-x.txt"  # not the package's pattern
+    for p in (stale, live, foreign):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x" * 100)
+    net = load_model(random_checkpoint, planes=8)
+    infer_scene(scene3, tmp_path, net, InferSettings(num_views=2, size=(64, 80),
+                                                     progress=False), view_ids=[0])
+    assert not stale.exists() and live.exists() and foreign.exists()

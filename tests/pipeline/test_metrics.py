@@ -9,7 +9,7 @@ import pytest
 from scipy.io import savemat
 from scipy.spatial.distance import cdist, pdist
 
-from cvptools.pipeline._ply import read_ply, write_ply
+from cvptools.data.ply import read_ply, write_ply
 from cvptools.pipeline.evaluate import (
     BoxMask,
     CloudMetricSettings,

@@ -14,7 +14,7 @@ import pytest
 from scipy.io import savemat
 
 from cvptools.cli import main
-from cvptools.pipeline._ply import read_ply, write_ply
+from cvptools.data.ply import read_ply, write_ply
 from cvptools.pipeline.evaluate import evaluate_point_cloud
 from cvptools.pipeline.infer import InferSettings, load_model
 from cvptools.pipeline.reconstruct import ReconstructSettings, reconstruct_scene

@@ -68,8 +68,8 @@ def test_failed_write_leaves_previous_checkpoint_untouched(run_dir, monkeypatch)
 
     def truncating_save(obj, f, *a, **kw):  # a disk that silently loses half the bytes
         real_save(obj, f, *a, **kw)
-        data = open(f, "rb").read()
-        open(f, "wb").write(data[: len(data) // 2])
+        f.flush()
+        f.truncate(f.tell() // 2)
 
     monkeypatch.setattr(torch, "save", truncating_save)
     with pytest.raises(ValueError, match="corrupted or truncated"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 
 import pytest
 import torch
@@ -220,3 +221,38 @@ def test_bf16_training_steps_have_finite_gradients(tmp_path):
     assert res.global_step == 3
     assert tr.extra["skipped_steps"] == 0
     assert all(torch.isfinite(p).all() for p in tr.net.parameters())
+
+
+def test_resume_at_the_end_of_the_first_epoch_gives_no_scheduler_warning(tmp_path):
+    import warnings
+
+    cfg = tiny_cfg(epochs=2, train_scenes=2, val_scenes=0)  # one step per epoch
+    res = StopAfter(cfg, tmp_path, stop_at=1, progress=False, quiet=True).fit()
+    ck = load_checkpoint(tmp_path / "last.pt")
+    assert res.interrupted == "SIGTERM" and (ck["epoch"], ck["step"]) == (0, 1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = train(cfg, tmp_path, resume="last", progress=False, quiet=True)
+    assert res.epochs_done == 2
+    assert not [w for w in caught if "lr_scheduler.step()" in str(w.message)], \
+        [str(w.message) for w in caught]
+
+
+def test_fresh_run_starts_its_own_metrics_and_removes_dead_temporaries(tmp_path):
+    import subprocess
+
+    from cvptools._atomic import temp_path
+
+    tmp_path.mkdir(exist_ok=True)
+    # A run that died before its first checkpoint: a metrics.csv, a checkpoint temporary.
+    (tmp_path / "metrics.csv").write_text("kind,epoch\ntrain,0\ntrain,0\n")
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    stale = temp_path(tmp_path / "last.pt")
+    stale = stale.with_name(stale.name.replace(f".{os.getpid()}-", f".{proc.pid}-"))
+    stale.write_bytes(b"\0" * 1000)
+    train(tiny_cfg(train_scenes=2, val_scenes=0), tmp_path, progress=False, quiet=True)
+    assert not stale.exists()
+    train_rows = rows(tmp_path, "train")
+    assert [r["global_step"] for r in train_rows] == ["1"]
+    assert tmp_path.joinpath("metrics.csv").read_text().splitlines()[0].startswith("time,kind,")
