@@ -422,7 +422,7 @@ class CloudMetricSettings:
             if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
                 raise ValueError(f"{name} must be a number > 0, got {v!r}")
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v}")
+                raise ValueError(f"{name} must be > 0 and finite, got {v}")
             object.__setattr__(self, name, float(v))
         if (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
                 or self.seed < 0):
