@@ -22,7 +22,9 @@ import ctypes.util
 import functools
 import os
 
-__all__ = ["DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "tune_cpu_allocator"]
+__all__ = [
+    "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "release_free_heap", "tune_cpu_allocator",
+]
 
 #: Blocks of at least this many bytes are mmapped (and unmapped when freed): 16 MiB.
 DEFAULT_MMAP_THRESHOLD = 16 << 20
@@ -86,12 +88,29 @@ def tune_cpu_allocator(
 
 @functools.lru_cache(maxsize=1)
 def _glibc() -> ctypes.CDLL | None:
-    """The C library when it is glibc (it has ``mallopt``), else None."""
+    """The C library when it is glibc (it has ``mallopt`` and ``malloc_trim``), else None."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         libc.gnu_get_libc_version  # noqa: B018  (other C libraries lack it)
         libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
     except (OSError, AttributeError):
         return None
     return libc
 
+
+def release_free_heap() -> bool:
+    """Give the C heap's free pages back to the system (glibc ``malloc_trim(0)``).
+
+    Freed tensors stay in the heap's free lists (counted in resident memory) until reused;
+    before a volume-sized allocation, which the heap cannot serve from them anyway, returning
+    them lowers peak memory. It changes no allocator setting and frees no live memory.
+
+    Returns:
+        True where the C library is glibc (and the call was made), else False.
+    """
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.malloc_trim(0)
+    return True

@@ -14,6 +14,7 @@ from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
 from cvptools.layers.regularization import per_sample_batch_stats
+from cvptools.runtime import release_free_heap
 
 __all__ = ["ENGINES", "Engine", "FastEngine", "PlainEngine", "resolve_engine"]
 
@@ -54,6 +55,11 @@ class Engine(abc.ABC):
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         """Whether a call with ``module`` would take a fast path now (grad mode included)."""
         return False
+
+    def before_volume(self) -> None:
+        """Called by the model before it builds a volume-sized tensor (each level's cost
+        volume); an engine may release memory here. Does nothing by default."""
+        return None
 
 
 def _plain_features(
@@ -112,11 +118,16 @@ class FastEngine(Engine):
             is a small share of the work.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
+        release_heap: before each cost volume, give the C heap's free pages back to the
+            system (:func:`cvptools.runtime.release_free_heap`, glibc only): freed
+            activations held in the heap's free lists otherwise add ~0.1 GiB to the peak
+            memory of a 640x480 forward. No allocator setting changes.
     """
 
     tile_pixels: int | None = 2**16
     chunk_bytes: int | None = 16 << 20
     channels_last: bool = True
+    release_heap: bool = True
     name: ClassVar[str] = "fast"
 
     def __post_init__(self) -> None:
@@ -127,6 +138,10 @@ class FastEngine(Engine):
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)
+
+    def before_volume(self) -> None:
+        if self.release_heap:
+            release_free_heap()
 
     def features(
         self,

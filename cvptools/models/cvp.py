@@ -344,6 +344,7 @@ class CVPMVSNet(nn.Module):
             else:
                 ref_f = self._features(engine, x[:, :1], lp)[:, 0]
                 src_f = self._view_features(engine, x, lp)
+            engine.before_volume()
             cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp, opts.variance_options())
             passes = cfg.propagation_passes if select else 0
             if not passes:

@@ -7,7 +7,6 @@ can hold (tracemalloc's peak, numpy's buffers included).
 
 from __future__ import annotations
 
-import struct
 import tracemalloc
 from pathlib import Path
 
@@ -15,6 +14,8 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
+from fuzzing import BUDGET, apply_edits, check_read  # noqa: E402
+from fuzzing import edits as byte_edits  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -31,25 +32,11 @@ from cvptools.data.ply import read_ply, write_ply  # noqa: E402
 FUZZ = settings(max_examples=120, deadline=3000, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 #: Peak allocation allowed while reading a file of ``n`` bytes.
-BUDGET = 64 * 1024 * 1024
 
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("fuzz")
-
-
-def check_read(fn, path: Path, size: int) -> None:
-    """``fn(path)`` returns, or raises ValueError / OSError naming ``path``; bounded memory."""
-    tracemalloc.start()
-    try:
-        fn(path)
-    except (ValueError, OSError) as exc:
-        assert str(path) in str(exc) or path.name in str(exc), repr(exc)
-    finally:
-        _, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-    assert peak < BUDGET + 200 * size, (peak, size)
 
 
 # ---------------------------------------------------------------------------------- PLY
@@ -121,21 +108,11 @@ def valid_plys(work) -> list[bytes]:
 
 
 @FUZZ
-@given(which=st.integers(0, 3), edits=st.lists(
-    st.tuples(st.floats(0, 1), st.integers(0, 255), st.sampled_from(["set", "cut", "ins"])),
-    min_size=1, max_size=4))
+@given(which=st.integers(0, 3), edits=byte_edits(4))
 def test_ply_reader_on_mutated_files(work, valid_plys, which, edits):
-    data = bytearray(valid_plys[which])
-    for where, byte, op in edits:
-        i = int(where * max(0, len(data) - 1))
-        if op == "set" and data:
-            data[i] = byte
-        elif op == "cut":
-            del data[i:]
-        else:
-            data[i:i] = bytes([byte])
+    data = apply_edits(valid_plys[which], edits)
     path = work / "m.ply"
-    path.write_bytes(bytes(data))
+    path.write_bytes(data)
     check_read(read_ply, path, len(data))
 
 
@@ -200,26 +177,14 @@ def valid_binary(work) -> dict[str, bytes]:
 
 
 @FUZZ
-@given(which=st.sampled_from(["cameras", "images", "points3D"]), edits=st.lists(
-    st.tuples(st.floats(0, 1), st.integers(0, 255), st.sampled_from(["set", "cut", "ins",
-                                                                      "count"])),
-    min_size=1, max_size=4), big=st.sampled_from([0, 1, 2**31, 2**32, 2**63, 2**64 - 1]))
+@given(which=st.sampled_from(["cameras", "images", "points3D"]),
+       edits=byte_edits(4, ("set", "cut", "ins", "count")),
+       big=st.sampled_from([0, 1, 2**31, 2**32, 2**63, 2**64 - 1]))
 def test_colmap_binary_readers(work, valid_binary, which, edits, big):
     folder = work / "bin"
     folder.mkdir(exist_ok=True)
     files = dict(valid_binary)
-    data = bytearray(files[which])
-    for where, byte, op in edits:
-        i = int(where * max(0, len(data) - 1))
-        if op == "set" and data:
-            data[i] = byte
-        elif op == "cut":
-            del data[i:]
-        elif op == "ins":
-            data[i:i] = bytes([byte])
-        elif len(data) >= i + 8:  # a count or id field replaced by a large value
-            data[i:i + 8] = struct.pack("<Q", big)
-    files[which] = bytes(data)
+    files[which] = apply_edits(files[which], edits, big)
     for name, raw in files.items():
         (folder / f"{name}.bin").write_bytes(raw)
     size = sum(len(b) for b in files.values())

@@ -129,3 +129,28 @@ def test_results_do_not_depend_on_earlier_calls():
             engine.regularize(net, torch.randn(1, 16, 3, 12, 16))
         after, after_f = engine.regularize(net, x), engine.features(fnet, img)
     assert torch.equal(after, before) and torch.equal(after_f, before_f)
+
+
+def test_fast_engine_releases_the_heap_before_each_cost_volume(monkeypatch):
+    """The model calls ``before_volume`` once per level; the fast engine then returns the
+    heap's free pages (``release_heap``), the plain engine and ``release_heap=False`` not."""
+    from cvptools.engine import engines
+    from cvptools.models import CVPConfig, CVPMVSNet
+    from cvptools.runtime import release_free_heap
+
+    calls = []
+    monkeypatch.setattr(engines, "release_free_heap", lambda: calls.append(1) or True)
+    assert isinstance(release_free_heap(), bool)  # the real call: glibc or not, no error
+    net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, residual_hypotheses=4)).eval()
+    V, H, W = 2, 16, 16
+    K = torch.tensor([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]]).expand(1, V, 3, 3).clone()
+    E = torch.eye(4).expand(1, V, 4, 4).clone()
+    E[0, 1, 0, 3] = 0.5
+    args = (torch.rand(1, V, 3, H, W), K, E, torch.tensor([5.0]), torch.tensor([15.0]))
+    for engine, want in ((engines.FastEngine(), 2), (engines.FastEngine(release_heap=False), 0),
+                         (engines.PlainEngine(), 0)):
+        calls.clear()
+        monkeypatch.setattr("cvptools.models.cvp.resolve_engine", lambda *a, e=engine: e)
+        with torch.no_grad():
+            net(*args)
+        assert len(calls) == want, engine

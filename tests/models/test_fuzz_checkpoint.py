@@ -9,13 +9,15 @@ more than the file holds.
 
 from __future__ import annotations
 
-import tracemalloc
 from pathlib import Path
 
 import pytest
 import torch
 
 hypothesis = pytest.importorskip("hypothesis")
+from fuzzing import apply_edits  # noqa: E402
+from fuzzing import check_read as _check_read  # noqa: E402
+from fuzzing import edits as byte_edits  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -26,7 +28,6 @@ from cvptools.training.checkpoint import load_checkpoint  # noqa: E402
 
 FUZZ = settings(max_examples=60, deadline=5000, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-BUDGET = 64 * 1024 * 1024
 READERS = {"read_checkpoint": read_checkpoint, "CVPMVSNet.load": CVPMVSNet.load,
            "load_checkpoint": load_checkpoint}
 
@@ -50,33 +51,15 @@ def valid(work: Path) -> bytes:
 
 
 def check_read(reader, path: Path, size: int) -> None:
-    tracemalloc.start()
-    try:
-        reader(path)
-    except (ValueError, OSError) as exc:
-        assert str(path) in str(exc), repr(exc)
-    finally:
-        _, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-    assert peak < BUDGET + 50 * size, (peak, size)
+    _check_read(reader, path, size, per_byte=50)
 
 
 @FUZZ
-@given(reader=st.sampled_from(sorted(READERS)), edits=st.lists(
-    st.tuples(st.floats(0, 1), st.integers(0, 255), st.sampled_from(["set", "cut", "ins"])),
-    min_size=1, max_size=3))
+@given(reader=st.sampled_from(sorted(READERS)), edits=byte_edits(3))
 def test_damaged_files(work, reader, edits):
-    data = bytearray(valid(work))
-    for where, byte, op in edits:
-        i = int(where * max(0, len(data) - 1))
-        if op == "set" and data:
-            data[i] = byte
-        elif op == "cut":
-            del data[i:]
-        else:
-            data[i:i] = bytes([byte])
+    data = apply_edits(valid(work), edits)
     path = work / "damaged.pt"
-    path.write_bytes(bytes(data))
+    path.write_bytes(data)
     check_read(READERS[reader], path, len(data))
 
 
