@@ -15,6 +15,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -23,7 +24,9 @@ from cvptools._validation import check_camera_matrices
 
 __all__ = [
     "CamFile",
+    "PfmHeader",
     "read_pfm",
+    "read_pfm_header",
     "write_pfm",
     "read_cam_txt",
     "write_cam_txt",
@@ -67,27 +70,30 @@ def _check_exists(path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------- PFM
-def read_pfm(path: PathLike) -> np.ndarray:
-    """Read a PFM image (a depth map, usually).
+class PfmHeader(NamedTuple):
+    """The header of a PFM file (see :func:`read_pfm_header`).
 
-    The header is ``Pf`` (grey) or ``PF`` (colour), then ``W H``, then a scale whose sign
-    gives the byte order (negative = little-endian, positive = big-endian); rows are stored
-    bottom-up. NaN and infinity are returned as stored.
-
-    Args:
-        path: the ``.pfm`` file.
-
-    Returns:
-        float32 array, ``(H, W)`` for ``Pf`` or ``(H, W, 3)`` for ``PF``, rows top-down,
-        native byte order.
-
-    Raises:
-        FileNotFoundError: if ``path`` does not exist.
-        ValueError: naming the file, on a bad header or a truncated payload.
+    Attributes:
+        channels: 1 (``Pf``, grey) or 3 (``PF``, colour).
+        width: image width (px).
+        height: image height (px).
+        scale: the header's scale; negative = little-endian payload.
+        offset: byte offset of the payload (after the header's ending whitespace byte).
     """
-    path = Path(path)
-    _check_exists(path)
-    data = path.read_bytes()
+
+    channels: int
+    width: int
+    height: int
+    scale: float
+    offset: int
+
+
+#: Bytes of a file :func:`read_pfm_header` reads at most (4 fields of <= 64 bytes each).
+_PFM_HEADER_BYTES = 4 * 66
+
+
+def _parse_pfm_header(data: bytes, path: Path) -> PfmHeader:
+    """The header at the start of ``data`` (the file's first bytes or all of it)."""
     # Header: three whitespace-separated fields after the magic, one whitespace byte after
     # the scale, then the payload. Writers disagree on newlines, so parse tokens.
     pos = 0
@@ -132,6 +138,44 @@ def read_pfm(path: PathLike) -> np.ndarray:
     scale = float(tokens[3])
     if scale == 0 or not math.isfinite(scale):
         raise ValueError(f"{path}: bad PFM header: scale {scale} must be finite and non-zero")
+    return PfmHeader(channels, width, height, scale, pos)
+
+
+def read_pfm_header(path: PathLike) -> PfmHeader:
+    """Read and check only the header of a PFM file (see :func:`read_pfm`).
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        ValueError: naming the file, on a bad header.
+    """
+    path = Path(path)
+    _check_exists(path)
+    with open(path, "rb") as f:
+        return _parse_pfm_header(f.read(_PFM_HEADER_BYTES), path)
+
+
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM image (a depth map, usually).
+
+    The header is ``Pf`` (grey) or ``PF`` (colour), then ``W H``, then a scale whose sign
+    gives the byte order (negative = little-endian, positive = big-endian); rows are stored
+    bottom-up. NaN and infinity are returned as stored.
+
+    Args:
+        path: the ``.pfm`` file.
+
+    Returns:
+        float32 array, ``(H, W)`` for ``Pf`` or ``(H, W, 3)`` for ``PF``, rows top-down,
+        native byte order.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        ValueError: naming the file, on a bad header or a truncated payload.
+    """
+    path = Path(path)
+    _check_exists(path)
+    data = path.read_bytes()
+    channels, width, height, scale, pos = _parse_pfm_header(data, path)
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     count = width * height * channels
     need = count * 4

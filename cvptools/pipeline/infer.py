@@ -68,6 +68,7 @@ import torch
 from cvptools._atomic import atomic_write_text, remove_stale_temps
 from cvptools.data.io import (
     read_cam_txt,
+    read_pfm_header,
     write_cam_txt,
     write_image,
     write_pair_txt,
@@ -406,32 +407,17 @@ def output_folders(out_dir: str | os.PathLike) -> list[Path]:
 def _pfm_whole(path: Path, size: tuple[int, int]) -> bool:
     """Whether ``path`` is a grey PFM of ``size`` ``(H, W)`` holding exactly its payload.
 
-    Only the header is read; the payload is checked by the file size.
+    Only the header is read (:func:`~cvptools.data.io.read_pfm_header`); the payload is
+    checked by the file size.
     """
     try:
-        with open(path, "rb") as f:
-            head = f.read(128)
-            total = os.fstat(f.fileno()).st_size
-    except OSError:
+        head = read_pfm_header(path)
+        total = path.stat().st_size
+    except (OSError, ValueError):
         return False
-    tok, pos = [], 0
-    while len(tok) < 4:
-        while pos < len(head) and head[pos:pos + 1].isspace():
-            pos += 1
-        start = pos
-        while pos < len(head) and not head[pos:pos + 1].isspace():
-            pos += 1
-        if start == pos or pos >= len(head):
-            return False
-        tok.append(head[start:pos])
-    pos += 1  # the whitespace byte ending the header
-    try:
-        w, h, scale = int(tok[1]), int(tok[2]), float(tok[3])
-    except ValueError:
+    if head.channels != 1 or (head.height, head.width) != tuple(size):
         return False
-    if tok[0] != b"Pf" or (h, w) != tuple(size) or not np.isfinite(scale) or scale == 0:
-        return False
-    return total - pos in (h * w * 4, h * w * 4 + 1)
+    return total - head.offset in (head.height * head.width * 4, head.height * head.width * 4 + 1)
 
 
 def _png_whole(path: Path) -> bool:

@@ -504,3 +504,16 @@ def test_long_malformed_numbers_are_refused_quickly(tmp_path):
     with pytest.raises(ValueError, match=r"pair\.txt:5: score '1111.*' is not a number"):
         read_pair_txt(p)
     assert time.perf_counter() - t0 < 2.0
+
+
+def test_read_pfm_header_matches_the_written_file(tmp_path):
+    from cvptools.data.io import read_pfm_header
+
+    p = tmp_path / "d.pfm"
+    write_pfm(p, np.zeros((5, 7), np.float32))
+    head = read_pfm_header(p)
+    assert (head.channels, head.width, head.height) == (1, 7, 5) and head.scale < 0
+    assert p.stat().st_size - head.offset == 5 * 7 * 4
+    p.write_bytes(b"Pf\n7 x\n-1\n")
+    with pytest.raises(ValueError, match=str(p)):
+        read_pfm_header(p)
