@@ -18,7 +18,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+	@seed=$${SEED:-$$(date +%s)}; echo "random test order: SEED=$$seed (make test SEED=$$seed repeats it)"; \
+	$(PY) -m pytest -q -p randomly --randomly-seed=$$seed; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

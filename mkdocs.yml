@@ -70,9 +70,15 @@ validation:
 
 nav:
   - Home: index.md
+  - Installation: install.md
+  - File formats: formats.md
   - Concepts: concepts.md
   - Design notes: design.md
   - For kornia users: kornia.md
+  - Real photographs: real_photos.md
+  - COLMAP in and out: colmap.md
+  - ONNX export: onnx.md
+  - Adapt to your scenes: adapt.md
   - Tutorials:
       - tutorials/index.md
       - 1. Depth sampling vs resolution: tutorials/01_depth_sampling.md

@@ -25,7 +25,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 
 __all__ = ["main", "build_parser", "CLIError", "COMMANDS", "flag_errors", "name_flags",
-           "check_output_file", "describe_error"]
+           "check_output_file", "describe_error", "add_threads_argument"]
 
 #: Subcommand modules under ``cvptools.commands``, in the order ``--help`` lists them.
 COMMANDS = (
@@ -39,6 +39,10 @@ COMMANDS = (
     "reconstruct",
     "demo",
     "convert_checkpoint",
+    "export",
+    "convert",
+    "adapt",
+    "mvs2colmap",
 )
 
 
@@ -142,7 +146,32 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    for sub_parser in sub.choices.values():
+        add_threads_argument(sub_parser)
     return parser
+
+
+def _threads(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}")
+    return value
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--threads N`` (CPU threads for torch's operators) to a subcommand's parser;
+    :func:`main` applies it with :func:`cvptools.runtime.set_cpu_threads` before the command
+    runs. Every subcommand gets it from :func:`build_parser`."""
+    from cvptools.runtime import available_cores
+
+    parser.add_argument(
+        "--threads", type=_threads, default=None, metavar="N",
+        help=f"CPU threads for the computation (default: the cores available to this "
+             f"process, {available_cores()} here)",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -152,9 +181,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 1
-    from cvptools.runtime import tune_cpu_allocator
+    from cvptools.runtime import set_cpu_threads, tune_cpu_allocator
 
     tune_cpu_allocator()  # fewer page faults, bounded resident memory (see runtime)
+    set_cpu_threads(getattr(args, "threads", None))
     try:
         return int(args.func(args) or 0)
     except (CLIError, ValueError, OSError) as exc:

@@ -12,7 +12,8 @@ is recycled from the heap (no page faults once the heap has grown; peak memory v
 fragmentation). The ``cvptools`` command line calls it at start with the defaults.
 
 It changes the whole process, so the library never calls it: a program embedding cvptools
-calls it once if it wants the same behaviour.
+calls it once if it wants the same behaviour. The same holds for :func:`set_cpu_threads`,
+which the command line applies for its ``--threads`` option.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import functools
 import os
 
 __all__ = [
-    "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "release_free_heap", "tune_cpu_allocator",
+    "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "available_cores", "release_free_heap",
+    "set_cpu_threads", "tune_cpu_allocator",
 ]
 
 #: Blocks of at least this many bytes are mmapped (and unmapped when freed): 16 MiB.
@@ -114,3 +116,38 @@ def release_free_heap() -> bool:
         return False
     libc.malloc_trim(0)
     return True
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one, e.g. a
+    container's or ``taskset``'s share, else ``os.cpu_count()``); at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def set_cpu_threads(threads: int | None = None) -> int:
+    """Set the threads torch's CPU operators use (``torch.set_num_threads``), process-wide.
+
+    Args:
+        threads: an int >= 1, or None for :func:`available_cores` (torch's own default counts
+            the machine's cores, which oversubscribes a container or a ``taskset`` share);
+            with None and ``OMP_NUM_THREADS`` set in the environment, that setting stays.
+
+    Returns:
+        The thread count now in effect.
+
+    Raises:
+        ValueError: ``threads`` is not None or an int >= 1.
+    """
+    import torch  # here: the allocator functions above must not need torch
+
+    if threads is None:
+        if os.environ.get("OMP_NUM_THREADS"):
+            return torch.get_num_threads()
+        threads = available_cores()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be None or an int >= 1, got {threads!r}")
+    torch.set_num_threads(threads)
+    return torch.get_num_threads()

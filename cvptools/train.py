@@ -15,10 +15,12 @@ __all__ = ["main", "build_parser"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (the same flags as ``cvptools train``)."""
+    from cvptools.cli import add_threads_argument
     from cvptools.commands.train import DESCRIPTION, add_arguments
 
     p = argparse.ArgumentParser(prog="python -m cvptools.train", description=DESCRIPTION)
     add_arguments(p)
+    add_threads_argument(p)
     return p
 
 
@@ -26,8 +28,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and train; returns the exit status (2 on user errors)."""
     from cvptools.cli import CLIError
     from cvptools.commands.train import run
+    from cvptools.runtime import set_cpu_threads
 
     args = build_parser().parse_args(argv)
+    set_cpu_threads(args.threads)
     try:
         return run(args)
     except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:

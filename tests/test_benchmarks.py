@@ -89,6 +89,7 @@ def test_against_released_takes_the_median_of_same_round_ratios():
     assert abs(a["at_released_speed_s"] - 12.5 / 2.4) < 1e-12
     assert a["rss_ratio"] == 1.6 / 1.0
     ((name, measured, met),) = [t for t in forward.targets([], [a]) if "released" in t[0]]
-    assert name.startswith("fp32 640x480/5: <= 5.5 s") and met and measured.startswith("5.21 s")
+    assert name.startswith("fp32 640x480/5: >= ") and "released-equivalent" in name
+    assert met and measured == "2.40x"  # 2.4x meets both the AVX2 (1.5x) and AVX-512 (2x) bar
     assert forward.against_released(ours, equiv[:2]) is None  # rounds must pair up
     assert forward.against_released([{**ours[0], "case": "640x480/3"}], equiv[:1]) is None

@@ -27,10 +27,10 @@
 #    CVP-MVSNet checkpoint.
 #
 # It uses the bundled weights `cvptools/weights/cvp_synthetic.pt`, trained on synthetic
-# scenes only. **The numbers below are measured on this run with whatever weights are
-# installed**: they say how those weights do on this scene, not how accurate CVP-MVSNet is.
-# At the time of writing the bundled file is an early training checkpoint and will be
-# replaced; rerun the tutorial to see the numbers of the weights you have.
+# scenes only on a CPU (how, and their accuracy on held-out scenes:
+# `cvptools/weights/README.md`). **The numbers below are measured on this run**: they say
+# how those weights do on this small scene, not how accurate CVP-MVSNet is. Rerun the
+# tutorial with other weights (`--weights`, `load_model(path)`) to see theirs.
 #
 # It runs on a CPU in a couple of minutes (160x128 images, 8 views).
 
@@ -127,8 +127,8 @@ plt.show()
 # DTU's usual 0.5 mm is meant for 1600x1200 images; at 160x128 one pixel covers about 2 mm
 # of surface, so this tutorial uses 2 mm. `--planes` sets the depth planes of the coarse
 # plane sweep: the default 96 is the paper's setting for DTU at full resolution, while at
-# this input's coarsest level (80x64) the 0.5 px rule of tutorial 1 asks for only about 30
-# (`cvptools plan --size 160x128 --depth-min 470 --depth-max 820`); 48, the count the
+# this input's coarsest level (80x64) the 0.5 px rule of tutorial 1 asks for only about
+# 20-30 (`cvptools plan SCENE` prints the count from the scene's cameras); 48, the count the
 # bundled weights were trained with, is plenty and halves the work of the sweep. With no
 # `--weights` the bundled weights are used; `--device auto` (the default) picks a GPU when
 # there is one.

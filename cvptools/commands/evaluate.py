@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 __all__ = ["register", "run", "METRIC_FLAGS"]
@@ -24,12 +25,15 @@ Three kinds of evaluation (combine them freely; at least one is needed):
                  OUT/SCENE/infer.json), GT resized (nearest) and cropped like the inference.
   one cloud      --ply REC.ply (--gt GT.ply [--obs-mask ObsMask.mat] [--plane Plane.mat]
                                 | --scene SYNTHETIC_SCENE)
-                 a synthetic scene supplies points.ply and its evaluation box (scene.json).
+                 a synthetic scene supplies points.ply and its evaluation box (scene.json);
+                 a DTU scan's ground truth is not in its scene folder: use the next form.
   DTU scans      --dtu-root "SampleSet/MVS Data" --recon-dir DIR [--scans 1 4 ...]
                  [--pattern NAME]
                  the cloud of scan n is DIR/scan{n}.ply (what `cvptools reconstruct --out DIR`
                  writes) or else DIR/mvsnet{n:03d}_l3.ply (the DTU / MVSNet name); --pattern
-                 sets one name, e.g. --pattern "mvsnet{scan:03d}_l3.ply".
+                 sets one name, e.g. --pattern "mvsnet{scan:03d}_l3.ply". The data root
+                 holds DTU's evaluation download: Points/stl/stl{n:03d}_total.ply,
+                 ObsMask/ObsMask{n}_10.mat and ObsMask/Plane{n}.mat.
 
 Point clouds follow DTU: the reconstruction is reduced to --spacing mm (seeded random order),
 accuracy = mean distance of the in-mask reduced points to the GT, completeness = mean distance
@@ -75,6 +79,7 @@ def register(subparsers) -> None:
     g.add_argument("--error-ply", metavar="PREFIX",
                    help="write error-coloured clouds PREFIX_accuracy.ply and "
                         "PREFIX_completeness.ply (DTU: PREFIX/scan{n}_*.ply)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
@@ -123,14 +128,14 @@ def run(args: argparse.Namespace) -> int:
             gt = Path(args.scene) / "points.ply"
             meta = Path(args.scene) / "scene.json"
             if not gt.is_file():
-                raise FileNotFoundError(f"{gt}: the scene has no GT point cloud")
+                raise FileNotFoundError(_no_gt_cloud(Path(args.scene), gt))
             if meta.is_file():
                 try:
                     bounds = json.loads(meta.read_text()).get("bounds")
                 except ValueError:
                     raise ValueError(f"{meta}: not valid JSON") from None
         m = evaluate_point_cloud(args.ply, gt, args.obs_mask, args.plane, bounds, settings,
-                                 error_ply_prefix=args.error_ply)
+                                 error_ply_prefix=args.error_ply, progress=not args.quiet)
         results["cloud"] = m.summary()
         print(format_table({Path(args.ply).name: pct(m.summary())}, cloud_cols))
     if args.dtu_root:
@@ -141,11 +146,29 @@ def run(args: argparse.Namespace) -> int:
         scans = args.scans or list(DTU_TEST_SCANS)
         with flag_errors(METRIC_FLAGS):
             r = evaluate_dtu(args.recon_dir, args.dtu_root, scans, settings,
-                             pattern=args.pattern, error_dir=args.error_ply)
+                             pattern=args.pattern, error_dir=args.error_ply,
+                             progress=not args.quiet)
         results["dtu"] = r
         rows = {f"scan{n}": pct(v) for n, v in r["scans"].items()}
         rows["mean"] = pct(r["mean"])
         print(format_table(rows, cloud_cols))
     if args.json:
         write_json(args.json, results)
+        print(f"metrics -> {args.json}")
     return 0
+
+
+def _no_gt_cloud(scene: Path, gt: Path) -> str:
+    """The message for ``--scene`` without ``points.ply``, naming the DTU flags for a scan."""
+    text = (f"{gt}: the scene has no GT point cloud (--scene supplies one only for synthetic "
+            "scenes)")
+    m = re.fullmatch(r"scan(\d+)", scene.resolve().name)
+    if m:
+        n = int(m.group(1))
+        text += (f"; DTU scan {n} is evaluated against DTU's evaluation data: --dtu-root "
+                 f"'SampleSet/MVS Data' --recon-dir DIR --scans {n}, or --gt "
+                 f"Points/stl/stl{n:03d}_total.ply --obs-mask ObsMask/ObsMask{n}_10.mat "
+                 f"--plane ObsMask/Plane{n}.mat")
+    else:
+        text += "; pass the ground truth with --gt GT.ply"
+    return text

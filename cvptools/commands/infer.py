@@ -60,8 +60,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--planes", type=int, default=None,
                    help="depth planes of the coarse plane sweep (count, even; default 96, or "
                         "the checkpoint's own with legacy numerics)")
-    g.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="arithmetic of the convolutions (geometry stays float32; default fp32)")
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="arithmetic of the convolutions (geometry stays float32): auto = bf16 "
+                        "where the device computes it natively (CPU with AMX or AVX512-BF16, "
+                        "CUDA with bfloat16), else fp32 (default auto)")
     g.add_argument("--upsampling", choices=("bicubic", "select"), default=None,
                    help="how finer levels start: bicubic (the paper) or select (best-matching "
                         "coarse neighbour at depth discontinuities, then propagated within "
@@ -142,12 +144,23 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from cvptools.cli import flag_errors
-    from cvptools.pipeline.infer import infer_scene, open_scenes
+    from cvptools.pipeline.infer import describe_execution, infer_scene, open_scenes
 
     settings = settings_from_args(args)  # the flags first, then the scenes, then the network
-    scenes = open_scenes(args.scene)  # validate every scene before loading the network
+    try:
+        scenes = open_scenes(args.scene)  # validate every scene before loading the network
+    except FileNotFoundError as exc:
+        from cvptools.cli import CLIError
+        from cvptools.commands.reconstruct import colmap_workspace_hint
+
+        hint = colmap_workspace_hint(args.scene)
+        if hint is None:
+            raise
+        raise CLIError(f"{exc}; {hint}") from None
     model, device, rank, world = model_from_args(args)
     settings = dataclasses.replace(settings, device=device)
+    if rank == 0:
+        print(f"running on {describe_execution(model, device)}", flush=True)
     for scene in scenes:
         with flag_errors(INPUT_FLAGS):
             r = infer_scene(scene, args.out, model, settings, rank=rank, world_size=world)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import math
+from pathlib import Path
 
-__all__ = ["register", "run", "print_reports", "EVAL_FLAGS"]
+__all__ = ["register", "run", "print_reports", "colmap_workspace_hint", "EVAL_FLAGS"]
 
 #: Evaluation fields of :class:`~cvptools.pipeline.reconstruct.ReconstructSettings` -> flags.
 EVAL_FLAGS = {"threshold": "--threshold", "dtu_eval": "--dtu-eval"}
@@ -43,32 +45,78 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def print_reports(reports: dict) -> None:
-    """One table row per scene: points, speed, depth and cloud metrics."""
+def print_reports(reports: dict, threshold: float = 0.5,
+                  out_root: str | Path | None = None) -> None:
+    """Where each scene's cloud went, then one table row per scene: points, speed, depth
+    and cloud metrics, with their units.
+
+    Args:
+        reports: ``{scene: SceneReport}`` of :func:`~cvptools.pipeline.reconstruct.
+            reconstruct_scenes`.
+        threshold: the f-score threshold the reports were computed with (scene unit).
+        out_root: the output root; names ``out_root/metrics.json`` when it was written.
+    """
     from cvptools.pipeline.evaluate import format_table
 
     rows = {}
     for name, r in reports.items():
+        print(f"{name}: {r.num_points} points -> {r.ply}")
         row = {"points": r.num_points, "spv": r.seconds_per_view}
         if r.depth:
-            row.update(mae=r.depth["mae"], w1=100 * r.depth.get("within_1", float("nan")),
-                       w2=100 * r.depth.get("within_2", float("nan")))
+            row.update(mae=r.depth["mae"], w1=100 * r.depth.get("within_1", math.nan),
+                       w2=100 * r.depth.get("within_2", math.nan))
         if r.cloud:
             row.update(acc=r.cloud["accuracy"], comp=r.cloud["completeness"],
-                       ov=r.cloud["overall"], f=100 * r.cloud["fscore"])
+                       ov=r.cloud["overall"], f=_pct(r.cloud["fscore"]))
         rows[name] = row
-    cols = [("points", "points", "d"), ("spv", "s/view", ".2f"), ("mae", "depth MAE", ".2f"),
-            ("w1", "<1 [%]", ".1f"), ("w2", "<2 [%]", ".1f"),
-            ("acc", "acc", ".3f"), ("comp", "comp", ".3f"),
-            ("ov", "overall", ".3f"), ("f", "f-score [%]", ".1f")]
+    cols = [("points", "points", "d"), ("spv", "infer [s/view]", ".2f"),
+            ("mae", "depth MAE [u]", ".2f"), ("w1", "<1u [%]", ".1f"), ("w2", "<2u [%]", ".1f"),
+            ("acc", "acc [u]", ".3f"), ("comp", "comp [u]", ".3f"),
+            ("ov", "overall [u]", ".3f"), ("f", f"f@{threshold:g}u [%]", ".1f")]
     print(format_table(rows, cols))
+    print("u: the scene's unit (mm for DTU and the synthetic scenes); <1u, <2u: share of "
+          "GT pixels within 1 and 2 u; f: f-score at --threshold; '-': no ground truth")
+    if out_root is not None and (Path(out_root) / "metrics.json").is_file() and any(
+            r.depth or r.cloud for r in reports.values()):
+        print(f"metrics -> {Path(out_root) / 'metrics.json'}")
+
+
+def _pct(v) -> float:
+    return math.nan if v is None else 100 * v
+
+
+#: COLMAP model folders of a workspace, relative to it, with the images folder their image
+#: names are relative to (None: not known from the layout); undistorted (dense) models first,
+#: as colmap2mvs needs PINHOLE cameras.
+_COLMAP_MODELS = (("dense/sparse", "dense/images"), ("dense/0/sparse", "dense/0/images"),
+                  ("sparse/0", "images"), ("sparse", "images"), (".", None))
+
+
+def colmap_workspace_hint(path: str | Path) -> str | None:
+    """How to convert ``path`` when it is a COLMAP workspace (or model folder), else None.
+
+    A folder counts as a COLMAP model when it holds ``cameras.{bin,txt}`` and
+    ``images.{bin,txt}``; the first of :data:`_COLMAP_MODELS` found under ``path`` is named.
+    """
+    root = Path(path)
+    for model, images in _COLMAP_MODELS:
+        d = root / model
+        if all((d / f"{n}.bin").is_file() or (d / f"{n}.txt").is_file()
+               for n in ("cameras", "images")):
+            m = d if model != "." else root
+            im = "IMAGES_DIR" if images is None else root / images
+            return (f"{root} is a COLMAP workspace, not an MVSNet-layout scene: convert it "
+                    f"first with `cvptools colmap2mvs {m} {im} SCENE` (undistorted "
+                    "PINHOLE cameras; run `colmap image_undistorter` first for models with "
+                    "distortion), then run this on SCENE")
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the reconstruction; returns the exit status."""
     import dataclasses
 
-    from cvptools.cli import flag_errors
+    from cvptools.cli import CLIError, flag_errors
     from cvptools.commands.fuse import fusion_from_args
     from cvptools.commands.infer import INPUT_FLAGS, model_from_args, settings_from_args
     from cvptools.pipeline.infer import open_scenes
@@ -82,12 +130,18 @@ def run(args: argparse.Namespace) -> int:
     with flag_errors(EVAL_FLAGS):
         settings = ReconstructSettings(infer, fusion=fusion, evaluate=not args.no_eval,
                                        threshold=args.threshold, dtu_eval=args.dtu_eval)
-    scenes = open_scenes(args.scene)  # validate every scene before loading the network
+    try:
+        scenes = open_scenes(args.scene)  # validate every scene before loading the network
+    except FileNotFoundError as exc:
+        hint = colmap_workspace_hint(args.scene)
+        if hint is None:
+            raise
+        raise CLIError(f"{exc}; {hint}") from None
     model, device, rank, world = model_from_args(args)
     settings = dataclasses.replace(settings, infer=dataclasses.replace(infer, device=device))
     with flag_errors({**INPUT_FLAGS, **EVAL_FLAGS}):
         reports = reconstruct_scenes(scenes, args.out, model, settings, rank=rank,
                                      world_size=world)
     if rank == 0:
-        print_reports(reports)
+        print_reports(reports, settings.threshold, None if args.no_eval else args.out)
     return 0

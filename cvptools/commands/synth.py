@@ -3,23 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
-__all__ = ["register", "run", "parse_size"]
+from cvptools.commands.plan import parse_size
 
-_SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse ``WxH`` into ``(width, height)``; ValueError naming ``--size`` otherwise."""
-    m = _SIZE.match(text)
-    if not m:
-        raise ValueError(f"--size must look like 160x128 (WxH in pixels), got {text!r}")
-    w, h = int(m.group(1)), int(m.group(2))
-    if w < 1 or h < 1:
-        raise ValueError(f"--size must be positive, got {text!r}")
-    return w, h
+__all__ = ["register", "run"]
 
 
 def register(subparsers) -> None:
@@ -32,7 +20,11 @@ def register(subparsers) -> None:
             "GT point cloud. --layout mvsnet writes one folder per scene, OUT/scene_SEED/ "
             "(images/, cams/, depths/, masks/, pair.txt, points.ply, scene.json); "
             "--layout dtu writes the DTU training layout (Cameras/, Rectified/, Depths/) "
-            "with one rig shared by all scans."
+            "with one rig shared by all scans. Cost: the defaults (49 views, a 0.5 mm GT "
+            "cloud of about 0.5 million points, 20 MB per scene) take about 30 s of CPU time "
+            "per 160x128 scene, 30-110 s of wall time on 2 shared cores; --views 10 "
+            "--point-spacing 1 takes about half of that and is enough for `cvptools "
+            "reconstruct`. A bar counts the rendered views."
         ),
     )
     p.add_argument("out", metavar="OUT", help="output folder (created)")
@@ -43,7 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None,
                    help="first scene seed, the next scenes take the following seeds (default: "
                         "the first seed of --split, or of the test split)")
-    p.add_argument("--views", type=int, default=49, help="cameras per scene (default 49)")
+    p.add_argument("--views", type=int, default=49,
+                   help="cameras per scene (default 49, like DTU; rendering time grows "
+                        "linearly with it)")
     p.add_argument("--layout", choices=("mvsnet", "dtu"), default="mvsnet",
                    help="output layout (default mvsnet)")
     p.add_argument("--split", choices=("train", "val", "test"), default=None,
@@ -52,8 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--rig-seed", type=int, default=None,
                    help="camera-rig seed (mvsnet default: the scene seed; dtu default 0, shared)")
     p.add_argument("--point-spacing", type=float, default=0.5,
-                   help="GT point-cloud grid spacing in mm, 0 skips the cloud (default 0.5; "
-                        "mvsnet layout only)")
+                   help="GT point-cloud grid spacing in mm, 0 skips the cloud (default 0.5, "
+                        "about 0.5 million points; the point count and time grow with "
+                        "1 / spacing^2; mvsnet layout only)")
     p.add_argument("--supersample", type=int, default=2,
                    help="anti-aliasing samples per pixel and axis, 1 disables (default 2)")
     p.add_argument("--image-scale", type=int, default=4,
@@ -64,6 +59,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-light-variation", action="store_true",
                    help="mvsnet layout: one light for every view (default: varies per view)")
     p.add_argument("--device", default=None, help="torch device to render on (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -99,9 +95,7 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"OUT exists and is not a folder: {out}")
 
-    from tqdm.auto import tqdm
-
-    from cvptools.data.synthetic import SPLIT_SEEDS, make_dataset, make_scene, write_scene
+    from cvptools.data.synthetic import SPLIT_SEEDS, make_dataset
 
     if args.layout == "dtu":
         split = args.split or "train"
@@ -110,14 +104,47 @@ def run(args: argparse.Namespace) -> int:
                      image_scale=args.image_scale,
                      rig_seed=0 if args.rig_seed is None else args.rig_seed,
                      supersample=args.supersample, num_lights=args.lights, device=args.device,
-                     progress=True)
+                     progress=not args.quiet)
         print(f"wrote {len(seeds)} scans ({split}, seeds {seeds[0]}-{seeds[-1]}) to {out}")
         return 0
-    spacing = args.point_spacing if args.point_spacing > 0 else None
-    for seed in tqdm(seeds, desc="synth", unit="scene"):
-        scene = make_scene(seed, width, height, args.views, args.device, rig_seed=args.rig_seed,
-                           supersample=args.supersample,
-                           light_variation=not args.no_light_variation, point_spacing=spacing)
-        write_scene(out / f"scene_{seed:05d}", scene)
-    print(f"wrote {len(seeds)} scenes (seeds {seeds[0]}-{seeds[-1]}) to {out}")
+    written = _write_scenes(args, out, seeds, width, height)
+    what = "scene" if len(written) == 1 else "scenes"
+    print(f"wrote {len(written)} {what} (seeds {seeds[0]}-{seeds[-1]}):")
+    for path in written:
+        print(f"  {path}")
     return 0
+
+
+#: What the bar shows during each stage of a scene (see ``make_scene``'s ``progress``).
+_STAGES = {"build": "building objects and textures", "render": "rendering",
+           "pairs": "choosing view pairs", "points": "GT point cloud", "write": "writing"}
+
+
+def _write_scenes(args, out: Path, seeds: list[int], width: int, height: int) -> list[Path]:
+    """Render and write the mvsnet-layout scenes under one bar counting rendered views."""
+    from tqdm.auto import tqdm
+
+    from cvptools.data.synthetic import make_scene, write_scene
+
+    spacing = args.point_spacing if args.point_spacing > 0 else None
+    written = []
+    with tqdm(total=len(seeds) * args.views, desc="synth", unit="view",
+              disable=args.quiet) as bar:
+        for i, seed in enumerate(seeds):
+            name = f"scene_{seed:05d}"
+            offset = i * args.views
+
+            def report(stage: str, done: int, total: int, name: str = name,
+                       offset: int = offset) -> None:
+                if stage == "render":
+                    bar.update(offset + done - bar.n)
+                bar.set_postfix_str(f"{name}: {_STAGES[stage]}")
+
+            scene = make_scene(seed, width, height, args.views, args.device,
+                               rig_seed=args.rig_seed, supersample=args.supersample,
+                               light_variation=not args.no_light_variation,
+                               point_spacing=spacing, progress=report)
+            report("write", 0, 1)
+            written.append(write_scene(out / name, scene))
+        bar.set_postfix_str("")
+    return written

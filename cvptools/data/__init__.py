@@ -19,7 +19,14 @@ _EXPORTS = {
     "read_colmap_model": "colmap", "colmap_to_mvsnet": "colmap",
     "write_colmap_model": "colmap", "ColmapModel": "colmap", "ColmapCamera": "colmap",
     "ColmapImage": "colmap", "ColmapPoint3D": "colmap",
+    "read_colmap_array": "colmap_dense", "write_colmap_array": "colmap_dense",
     "build_sample": "scene",
+    # calibrated photo sets (Strecha, Middlebury)
+    "read_strecha_camera": "strecha", "read_strecha_views": "strecha",
+    "strecha_to_mvsnet": "strecha", "StrechaCamera": "strecha",
+    "read_middlebury_par": "middlebury", "read_middlebury_bbox": "middlebury",
+    "read_middlebury_views": "middlebury", "middlebury_to_mvsnet": "middlebury",
+    "MiddleburyCamera": "middlebury", "CalibratedView": "calibrated",
     # synthetic
     "make_scene": "synthetic", "write_scene": "synthetic", "make_dataset": "synthetic",
     "SyntheticScene": "synthetic", "DEMO_SEED": "synthetic", "TRAIN_SEEDS": "synthetic",

@@ -27,6 +27,7 @@ import functools
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -634,6 +635,25 @@ def _check_size(width: int, height: int, num_views: int) -> None:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
 
 
+def _progress_reporter(progress, num_views: int, desc: str):
+    """``(report, close)`` for :func:`make_scene`'s ``progress`` (a bool or a callable)."""
+    if callable(progress):
+        return progress, lambda: None
+    if not progress:
+        return (lambda stage, done, total: None), lambda: None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=num_views, desc=desc, unit="view")
+
+    def report(stage: str, done: int, total: int) -> None:
+        if stage == "render":
+            bar.update(done - bar.n)
+        else:
+            bar.set_postfix_str(stage if done < total else "")
+
+    return report, bar.close
+
+
 def make_scene(
     seed: int,
     width: int = 160,
@@ -647,7 +667,7 @@ def make_scene(
     light_variation: bool = True,
     point_spacing: float | None = 0.5,
     chunk_rays: int = 1 << 18,
-    progress: bool = False,
+    progress: bool | Callable[[str, int, int], None] = False,
 ) -> SyntheticScene:
     """Generate and render one synthetic scene.
 
@@ -666,7 +686,12 @@ def make_scene(
             all views, so every surface point has the same colour in every view).
         point_spacing: GT point-cloud grid spacing (mm); None skips the point cloud.
         chunk_rays: rays cast at once (bounds memory; 1600x1184 works with the default).
-        progress: show a tqdm bar over the views.
+        progress: False; True for a tqdm bar over the views; or a callable
+            ``progress(stage, done, total)`` told as the work advances, stage by stage:
+            ``"build"`` (objects and textures), ``"render"`` (after each group of rendered
+            views: ``done`` of ``total`` views), ``"pairs"`` (view selection) and, with
+            ``point_spacing``, ``"points"`` (the GT cloud); every stage but ``"render"``
+            reports ``done`` 0 at its start and 1 (``total`` 1) at its end.
 
     Returns:
         A :class:`SyntheticScene` (tensors on ``device``, the point cloud on CPU).
@@ -681,7 +706,10 @@ def make_scene(
         raise ValueError(f"point_spacing must be > 0 mm or None, got {point_spacing!r}")
     rig_seed = int(seed) if rig_seed is None else int(rig_seed)
     dev = torch.device(device) if device is not None else torch.device("cpu")
+    report, close = _progress_reporter(progress, num_views, f"scene {seed}")
+    report("build", 0, 1)
     world = _build_world(seed, dev)
+    report("build", 1, 1)
     K, E = _build_rig(rig_seed, num_views, width, height)
     lights = _lights(seed, num_views, light_variation)
     _, Wv, Hv = _vis_size(width, height)
@@ -693,11 +721,7 @@ def make_scene(
     vis_p = torch.empty(num_views, Hv, Wv, dtype=torch.long)
     # Small views are rendered several at a time (fewer, larger tensor operations).
     group = max(1, chunk_rays // (height * width))
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=num_views, desc=f"scene {seed}", unit="view", leave=False)
+    report("render", 0, num_views)
     for g0 in range(0, num_views, group):
         g = slice(g0, min(num_views, g0 + group))
         img, d, pid = render_views(world.prims, world.textures, K[g], E[g], height, width,
@@ -709,16 +733,18 @@ def make_scene(
             d, pid = render_depth(world.prims, K_vis[g], E[g], Hv, Wv, dtype=torch.float32,
                                   device=dev, chunk_rays=chunk_rays)
         vis_d[g], vis_p[g] = d.float().cpu(), pid.cpu()
-        if bar is not None:
-            bar.update(g.stop - g.start)
-    if bar is not None:
-        bar.close()
+        report("render", g.stop, num_views)
     dmin, dmax = _depth_range(depths.cpu(), vis_d)
+    report("pairs", 0, 1)
     pairs = _pairs(K, E, vis_d)
+    report("pairs", 1, 1)
     if point_spacing is not None:
+        report("points", 0, 1)
         pts, cols, nrm = _gt_points(world, K_vis, E, vis_d, vis_p, float(point_spacing))
+        report("points", 1, 1)
     else:
         pts = cols = nrm = torch.zeros(0, 3)
+    close()
     return SyntheticScene(
         images=images, depths=depths, masks=depths > 0, intrinsics=K.to(dev),
         extrinsics=E.to(dev), depth_min=dmin.to(dev), depth_max=dmax.to(dev), pairs=pairs,

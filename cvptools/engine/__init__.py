@@ -13,6 +13,9 @@ An engine decides how to execute it:
   recording, the module is in training mode or is not of the expected structure;
 - ``"auto"``: ``"fast"`` on CPU when the oneDNN probe passes, ``"plain"`` elsewhere.
 
+:mod:`~cvptools.engine.precision` chooses the arithmetic per device (``precision="auto"``:
+bfloat16 where the hardware computes it natively) and describes the CPU for reports.
+
 Example:
     >>> import torch
     >>> from cvptools.engine import resolve_engine
@@ -27,6 +30,7 @@ Example:
 
 from cvptools.engine.engines import ENGINES, Engine, FastEngine, PlainEngine, resolve_engine
 from cvptools.engine.fastconv import OneDNNProbe, probe_onednn
+from cvptools.engine.precision import describe_cpu, native_bfloat16, resolve_precision
 
 __all__ = [
     "ENGINES",
@@ -34,6 +38,9 @@ __all__ = [
     "FastEngine",
     "OneDNNProbe",
     "PlainEngine",
+    "describe_cpu",
+    "native_bfloat16",
     "probe_onednn",
     "resolve_engine",
+    "resolve_precision",
 ]

@@ -13,7 +13,7 @@ from torch import nn
 from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
-from cvptools.layers.regularization import per_sample_batch_stats
+from cvptools.layers.regularization import BatchNormStats, per_sample_batch_stats
 from cvptools.runtime import release_free_heap
 
 __all__ = ["ENGINES", "Engine", "FastEngine", "PlainEngine", "resolve_engine"]
@@ -43,13 +43,19 @@ class Engine(abc.ABC):
 
     @abc.abstractmethod
     def regularize(
-        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+        self,
+        regularizer: nn.Module,
+        cost: torch.Tensor,
+        volume_stats: bool = False,
+        stats: BatchNormStats | None = None,
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``.
 
         ``volume_stats`` True: every BatchNorm normalises with each sample's own statistics
-        (:func:`~cvptools.layers.regularization.per_sample_batch_stats`); False: the module
-        as it is (eval mode: the running statistics).
+        (:func:`~cvptools.layers.regularization.per_sample_batch_stats`); ``stats``: with
+        these fixed statistics (``regularizer(cost, stats)``, a
+        :class:`~cvptools.layers.CostRegularization3D`); neither: the module as it is (eval
+        mode: the running statistics). ``volume_stats`` and ``stats`` exclude each other.
         """
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
@@ -69,10 +75,15 @@ def _plain_features(
 
 
 def _plain_regularize(
-    regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool
+    regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool,
+    stats: BatchNormStats | None,
 ) -> torch.Tensor:
+    if volume_stats and stats is not None:
+        raise ValueError("volume_stats and stats exclude each other")
     if volume_stats:
         return per_sample_batch_stats(regularizer, cost)
+    if stats is not None:
+        return regularizer(cost, stats)
     return regularizer(cost)
 
 
@@ -91,9 +102,13 @@ class PlainEngine(Engine):
         return _plain_features(feature_net, images, memory_format)
 
     def regularize(
-        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+        self,
+        regularizer: nn.Module,
+        cost: torch.Tensor,
+        volume_stats: bool = False,
+        stats: BatchNormStats | None = None,
     ) -> torch.Tensor:
-        return _plain_regularize(regularizer, cost, volume_stats)
+        return _plain_regularize(regularizer, cost, volume_stats, stats)
 
 
 @dataclass(frozen=True)
@@ -155,14 +170,23 @@ class FastEngine(Engine):
                                   self.channels_last)
 
     def regularize(
-        self, regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool = False
+        self,
+        regularizer: nn.Module,
+        cost: torch.Tensor,
+        volume_stats: bool = False,
+        stats: BatchNormStats | None = None,
     ) -> torch.Tensor:
-        if not reg.can_run_fast(regularizer, volume_stats):
-            return _plain_regularize(regularizer, cost, volume_stats)
+        if not reg.can_run_fast(regularizer, volume_stats, fixed_stats=stats is not None):
+            return _plain_regularize(regularizer, cost, volume_stats, stats)
         regularizer.check_cost(cost)
         if volume_stats:
+            if stats is not None:
+                raise ValueError("volume_stats and stats exclude each other")
             return reg.regularize_volume_stats(regularizer, cost, self.channels_last)
-        return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes)
+        if stats is not None:
+            regularizer.check_stats(stats)
+        return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes,
+                                     stats)
 
 
 def resolve_engine(name: str, device: torch.device | str) -> Engine:

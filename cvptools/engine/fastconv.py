@@ -306,7 +306,7 @@ def single_output_conv3d(
 
 def fold_batchnorm(
     weight: torch.Tensor, bias: torch.Tensor | None, bn: nn.modules.batchnorm._BatchNorm,
-    out_dim: int = 0,
+    out_dim: int = 0, mean: torch.Tensor | None = None, var: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Conv weight and bias with an eval-mode BatchNorm after it folded in.
 
@@ -316,19 +316,26 @@ def fold_batchnorm(
     Args:
         weight: the conv weight, output channels along ``out_dim``.
         bias: ``(C_out,)`` or None.
-        bn: a BatchNorm with running statistics (:func:`can_fold`).
+        bn: a BatchNorm with running statistics (:func:`can_fold`), or any BatchNorm when
+            ``mean`` and ``var`` are given.
         out_dim: the weight's output-channel dimension (1 for transposed convs).
+        mean, var: ``(C_out,)`` statistics to fold instead of ``bn``'s running ones.
 
     Returns:
         ``(weight', bias')``, ``bias'`` of shape ``(C_out,)``.
     """
-    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if (mean is None) != (var is None):
+        raise ValueError("mean and var must be given together")
+    if mean is None:
+        mean, var = bn.running_mean, bn.running_var
+    mean, var = mean.to(weight.dtype), var.to(weight.dtype)
+    scale = torch.rsqrt(var + bn.eps)
     if bn.weight is not None:
         scale = scale * bn.weight
     shape = [1] * weight.dim()
     shape[out_dim] = -1
-    b = torch.zeros_like(bn.running_mean) if bias is None else bias
-    shift = (b - bn.running_mean) * scale
+    b = torch.zeros_like(mean) if bias is None else bias
+    shift = (b - mean) * scale
     if bn.bias is not None:
         shift = shift + bn.bias
     return weight * scale.view(shape), shift

@@ -26,7 +26,7 @@ from torch import nn
 
 from cvptools.engine import fastconv as fc
 from cvptools.engine import rowstream as rs
-from cvptools.layers.regularization import CostRegularization3D
+from cvptools.layers.regularization import BatchNormStats, CostRegularization3D
 
 __all__ = [
     "STATS_BLOCK",
@@ -45,11 +45,12 @@ STATS_BLOCK = 2**12
 _Ref = CostRegularization3D  # the structure the fast paths implement
 
 
-def can_run_fast(net: nn.Module, volume_stats: bool = False) -> bool:
+def can_run_fast(net: nn.Module, volume_stats: bool = False, fixed_stats: bool = False) -> bool:
     """Whether the fast paths apply: autograd off, ``net`` a :class:`CostRegularization3D`
     in eval mode with its own forward, definition and the expected block structure (3x3x3
     convs, padding 1, the strides of ``BLOCKS``, BatchNorm with running statistics unless
-    ``volume_stats``, ReLU; a one-output 3x3x3 head)."""
+    ``volume_stats`` or ``fixed_stats`` (statistics given by the caller), ReLU; a one-output
+    3x3x3 head)."""
     if torch.is_grad_enabled() or not isinstance(net, _Ref) or net.training:
         return False
     cls = type(net)
@@ -67,7 +68,7 @@ def can_run_fast(net: nn.Module, volume_stats: bool = False) -> bool:
             isinstance(conv, kind) and _is_3x3x3(conv, s)
             and (not spec.transposed or conv.output_padding == (s - 1,) * 3)
             and isinstance(act, nn.ReLU)
-            and (fc.can_fold(bn) if not volume_stats
+            and (fc.can_fold(bn) if not (volume_stats or fixed_stats)
                  else isinstance(bn, nn.modules.batchnorm._BatchNorm) and not bn.training)
         ):
             return False
@@ -103,13 +104,16 @@ def _head(net: CostRegularization3D, dtype: torch.dtype, fmt: torch.memory_forma
 
 
 def folded_params(
-    net: CostRegularization3D, dtype: torch.dtype, fmt: torch.memory_format
+    net: CostRegularization3D, dtype: torch.dtype, fmt: torch.memory_format,
+    stats: BatchNormStats | None = None,
 ) -> dict[str, tuple]:
-    """Per block ``(weight, bias, stride, transposed)`` with BatchNorm folded in, and the
-    head's ``(weight, bias)`` under ``net.HEAD``, in ``dtype`` and layout ``fmt``."""
+    """Per block ``(weight, bias, stride, transposed)`` with BatchNorm folded in (its running
+    statistics, or those of ``stats``), and the head's ``(weight, bias)`` under ``net.HEAD``,
+    in ``dtype`` and layout ``fmt``."""
     p: dict[str, tuple] = {}
     for name, (w, bias, stride, transposed, bn) in _blocks(net).items():
-        w, b = fc.fold_batchnorm(w, bias, bn, out_dim=1 if transposed else 0)
+        mean, var = (None, None) if stats is None else stats[name]
+        w, b = fc.fold_batchnorm(w, bias, bn, out_dim=1 if transposed else 0, mean=mean, var=var)
         p[name] = (w.to(dtype).contiguous(memory_format=fmt), b.to(dtype), stride, transposed)
     p[net.HEAD] = _head(net, dtype, fmt)
     return p
@@ -153,7 +157,7 @@ def _layout(channels_last: bool) -> torch.memory_format:
 
 def regularize_folded(
     net: CostRegularization3D, cost: torch.Tensor, channels_last: bool = True,
-    chunk_bytes: int | None = None,
+    chunk_bytes: int | None = None, stats: BatchNormStats | None = None,
 ) -> torch.Tensor:
     """Eval-mode logits of ``net`` (:func:`can_run_fast`) with BatchNorm folded.
 
@@ -164,13 +168,15 @@ def regularize_folded(
         chunk_bytes: volumes whose full-resolution buffer (at the widest full-resolution
             channel count, the compute dtype) exceeds this are row-streamed
             (:func:`regularize_streamed`); None runs whole volumes.
+        stats: fixed BatchNorm statistics to fold instead of the running ones
+            (``net(cost, stats)``).
 
     Returns:
         ``(B, M, H, W)`` logits in the autocast dtype (else ``cost``'s), contiguous.
     """
     dtype = fc.autocast_dtype(cost)
     fmt = _layout(channels_last)
-    p = folded_params(net, dtype, fmt)
+    p = folded_params(net, dtype, fmt, stats)
     rows = None if chunk_bytes is None else stream_rows(net, cost.shape, dtype, chunk_bytes)
     if rows is None:
         ops = _FoldedOps(p, net.HEAD)

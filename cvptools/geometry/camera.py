@@ -17,6 +17,7 @@ from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import inverse_transformation, transform_points
 
 from cvptools._validation import check_finite, check_shape, check_tensor
+from cvptools.geometry.tracing import is_tracing
 
 __all__ = [
     "Camera",
@@ -61,6 +62,13 @@ def look_at(center: torch.Tensor, target: torch.Tensor, down: torch.Tensor) -> t
     E[:3, :3] = R
     E[:3, 3] = -R @ center
     return E
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a x b`` of ``(..., 3)`` vectors, written out as elementwise products."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
 def _factors(factor: float | Sequence[float]) -> tuple[float, float]:
@@ -166,15 +174,18 @@ class Camera:
             raise ValueError(
                 f"intrinsics dtype {intrinsics.dtype} differs from extrinsics {extrinsics.dtype}"
             )
-        check_finite(intrinsics, "intrinsics")
-        check_finite(extrinsics, "extrinsics")
         if int(height) < 1 or int(width) < 1:
             raise ValueError(f"image size must be positive, got height={height}, width={width}")
-        focal = intrinsics[..., 0, 0] * intrinsics[..., 1, 1]
-        if bool((focal.abs() < 1e-12).any()) or bool(
-            (torch.linalg.det(intrinsics.double()).abs() < 1e-12).any()
-        ):
-            raise ValueError("intrinsics must be invertible (found a singular K or zero focal)")
+        if not is_tracing():  # value checks: skipped while a graph exporter records
+            check_finite(intrinsics, "intrinsics")
+            check_finite(extrinsics, "extrinsics")
+            focal = intrinsics[..., 0, 0] * intrinsics[..., 1, 1]
+            if bool((focal.abs() < 1e-12).any()) or bool(
+                (torch.linalg.det(intrinsics.double()).abs() < 1e-12).any()
+            ):
+                raise ValueError(
+                    "intrinsics must be invertible (found a singular K or zero focal)"
+                )
         self.intrinsics = intrinsics
         self.extrinsics = extrinsics
         self.height = int(height)
@@ -222,6 +233,21 @@ class Camera:
         E = self.extrinsics
         # kornia's rigid inverse accepts (N, 4, 4) only: flatten the batch dims around it.
         return inverse_transformation(E.reshape(-1, 4, 4)).view(E.shape)
+
+    @property
+    def intrinsics_inverse(self) -> torch.Tensor:
+        """``K^-1`` ``(..., 3, 3)`` in closed form: the adjugate over the determinant.
+
+        With rows ``k_0, k_1, k_2`` of ``K``, the columns of ``K^-1`` are ``k_1 x k_2``,
+        ``k_2 x k_0`` and ``k_0 x k_1`` divided by ``det K = k_0 . (k_1 x k_2)``: elementwise
+        arithmetic, so it runs inside exported graphs (``torch.linalg.inv`` has no ONNX
+        operator), agrees with ``torch.linalg.inv`` to float rounding and is differentiable.
+        Valid for any invertible ``K`` (skew included; the constructor refuses singular ones).
+        """
+        k0, k1, k2 = self.intrinsics.unbind(-2)
+        cols = [_cross(k1, k2), _cross(k2, k0), _cross(k0, k1)]
+        det = (k0 * cols[0]).sum(-1)
+        return torch.stack(cols, -1) / det[..., None, None]
 
     @property
     def principal_axis(self) -> torch.Tensor:
@@ -446,7 +472,7 @@ class Camera:
             )
         grid = convert_points_to_homogeneous(self.pixel_grid())  # (H, W, 3)
         # Rays with camera-frame z = 1 (kornia's unproject_points ignores the skew K[0, 1]).
-        rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(self.intrinsics), grid)
+        rays = torch.einsum("...ij,hwj->...hwi", self.intrinsics_inverse, grid)
         rays = rays / rays[..., 2:3]
         pc = rays * depth.unsqueeze(-1)  # camera frame, z = depth
         return transform_points(self.camera_to_world, pc.flatten(-3, -2)).view(pc.shape)

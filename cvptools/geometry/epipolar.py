@@ -160,15 +160,17 @@ def epipolar_geometry(
     a, b = reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
     bb = b[:, None, None, :]
     good_depth = torch.isfinite(depth) & (depth > 0)
-    d = torch.where(good_depth, depth, torch.ones_like(depth))
+    # Scalar fill values (here and below): no image-sized constant in an exported graph.
+    d = torch.where(good_depth, depth, 1.0)
     pixels, front = project_rays(d.unsqueeze(1), a, b)
     pixels, front = pixels[:, 0], front[:, 0]
     # d/dd of the projection is (a_xy b_z - b_xy a_z) / z^2: its sign is that of the numerator.
     tangent = a[..., :2] * bb[..., 2:] - bb[..., :2] * a[..., 2:]
     norm = tangent.norm(dim=-1)
-    scale = norm.amax().clamp_min(torch.finfo(depth.dtype).tiny)
+    # Over every pixel; an explicit dim: the ONNX exporter has no full-tensor amax.
+    scale = norm.flatten().amax(0).clamp_min(torch.finfo(depth.dtype).tiny)
     line_ok = norm > 1e-12 * scale
-    direction = tangent / torch.where(line_ok, norm, torch.ones_like(norm)).unsqueeze(-1)
+    direction = tangent / torch.where(line_ok, norm, 1.0).unsqueeze(-1)
     valid = good_depth & front & line_ok
     return EpipolarGeometry(pixels, direction, valid, a, b)
 
@@ -199,10 +201,10 @@ def depth_at_source_pixel(
     num = ((q * b[..., 2:] - b[..., :2]) * e).sum(-1)
     den = ((a[..., :2] - q * a[..., 2:]) * e).sum(-1)
     den_ok = den.abs() > torch.finfo(den.dtype).eps * (a[..., :2].norm(dim=-1) + 1)
-    d = num / torch.where(den_ok, den, torch.ones_like(den))
+    d = num / torch.where(den_ok, den, 1.0)
     z_src = d * a[..., 2] + b[..., 2]
     valid = geometry.valid & den_ok & torch.isfinite(d) & (d > 0) & (z_src > DEPTH_EPS)
-    return torch.where(valid, d, torch.full_like(d, float("nan"))), valid
+    return torch.where(valid, d, float("nan")), valid
 
 
 class SearchRange(NamedTuple):
@@ -294,7 +296,7 @@ def residual_search_range(
     hi = torch.stack(uppers)
     ok = torch.stack(valids)
     any_ok = ok.any(0)
-    zero = torch.zeros_like(lo)
+    zero = 0.0
     if reduction == "mean":
         count = ok.sum(0).clamp_min(1).to(depth.dtype)
         lower = torch.where(ok, lo, zero).sum(0) / count
@@ -302,7 +304,7 @@ def residual_search_range(
     else:
         span = hi - lo
         fill = float("inf") if reduction == "min" else float("-inf")
-        span = torch.where(ok, span, torch.full_like(span, fill))
+        span = torch.where(ok, span, fill)
         idx = (span.argmin(0) if reduction == "min" else span.argmax(0)).unsqueeze(0)
         lower = torch.where(ok, lo, zero).gather(0, idx)[0]
         upper = torch.where(ok, hi, zero).gather(0, idx)[0]

@@ -25,6 +25,7 @@ from kornia.geometry.epipolar import projection_from_KRt, relative_camera_motion
 
 from cvptools._validation import check_batch, check_positive, check_same_device, check_shape
 from cvptools.geometry.camera import DEPTH_EPS, Camera, CameraLike, as_camera
+from cvptools.geometry.tracing import is_tracing
 
 __all__ = [
     "OUTSIDE_GRID",
@@ -77,7 +78,7 @@ def relative_projection(
     # 3x3 products are all it needs (pinned to projection_from_KRt in the tests).
     R_rel = src.rotation @ ref.rotation.transpose(-1, -2)
     t_rel = src.translation - (R_rel @ ref.translation.unsqueeze(-1)).squeeze(-1)
-    A = src.intrinsics @ R_rel @ torch.linalg.inv(ref.intrinsics)
+    A = src.intrinsics @ R_rel @ ref.intrinsics_inverse
     b = (src.intrinsics @ t_rel.unsqueeze(-1)).squeeze(-1)
     return A, b
 
@@ -114,7 +115,7 @@ def plane_sweep_homographies(
         ref.rotation, ref.translation.unsqueeze(-1), src.rotation, src.translation.unsqueeze(-1)
     )
     P = projection_from_KRt(src.intrinsics, R, t)  # (B, 3, 4)
-    K_inv = torch.linalg.inv(ref.intrinsics)
+    K_inv = ref.intrinsics_inverse
     A = P[..., :3] @ K_inv  # (B, 3, 3)
     outer = P[..., 3:] @ K_inv[:, 2:, :]  # (B, 3, 3): P's last column times n^T K_r^-1
     return A.unsqueeze(1) + outer.unsqueeze(1) / depths.to(A.dtype)[..., None, None]
@@ -130,7 +131,8 @@ def check_hypotheses(
         batch: expected ``B``.
         height: reference image height ``H``.
         width: reference image width ``W``.
-        positive: also require every depth > 0 (``ValueError`` otherwise).
+        positive: also require every depth > 0 (``ValueError`` otherwise; a value check,
+            skipped while a graph exporter records, :func:`~cvptools.geometry.tracing.is_tracing`).
 
     Returns:
         ``(B, M, H, W)`` hypotheses (planes as a broadcast view, no copy).
@@ -140,7 +142,7 @@ def check_hypotheses(
     else:
         check_shape(depth_hypotheses, "depth_hypotheses", ("B", "M", height, width))
     check_batch(batch, depth_hypotheses.shape[0], "depth_hypotheses")
-    if positive:
+    if positive and not is_tracing():
         check_positive(depth_hypotheses.detach(), "depth_hypotheses")
     if depth_hypotheses.dim() == 2:
         depth_hypotheses = depth_hypotheses[:, :, None, None].expand(-1, -1, height, width)
@@ -230,7 +232,7 @@ def project_rays(
     z = x[..., 2]
     front = z > DEPTH_EPS
     # Dividing by 1 behind the camera keeps xy and its gradient finite (0 * inf is NaN).
-    z_safe = torch.where(front, z, torch.ones_like(z))
+    z_safe = torch.where(front, z, 1.0)  # a scalar: no volume-sized constant when exported
     return x[..., :2] / z_safe.unsqueeze(-1), front
 
 

@@ -12,6 +12,7 @@ from cvptools.layers.hypotheses import (
     residual_hypotheses,
     upsample_depth,
 )
+from cvptools.layers.level_stats import LevelNormStats
 from cvptools.layers.pyramid import (
     DEFAULT_FEATURE_CHANNELS,
     FeatureNet,
@@ -22,6 +23,7 @@ from cvptools.layers.pyramid import (
 )
 from cvptools.layers.regression import DepthRegression, soft_argmax_depth, window_confidence
 from cvptools.layers.regularization import (
+    BatchNormStats,
     ConvBnReLU3d,
     CostRegularization3D,
     per_sample_batch_stats,
@@ -29,6 +31,7 @@ from cvptools.layers.regularization import (
 
 __all__ = [
     "DEFAULT_FEATURE_CHANNELS",
+    "BatchNormStats",
     "ConvBnReLU3d",
     "CostRegularization3D",
     "DepthCandidateSelection",
@@ -36,6 +39,7 @@ __all__ = [
     "FeatureNet",
     "FeaturePyramid",
     "ImagePyramid",
+    "LevelNormStats",
     "ResidualHypotheses",
     "VarianceCostVolume",
     "downsample_image",

@@ -17,6 +17,7 @@ from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
+from cvptools.geometry.tracing import is_tracing
 from cvptools.geometry.warping import reference_rays, sample_along_rays
 from cvptools.layers.cost_volume import source_views
 
@@ -25,6 +26,9 @@ __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
 #: Scoring works on chunks of about this many ``(candidate, pixel)`` samples (bounds the
 #: temporary ``(B, C, K, P)`` warped features; small enough to stay in the CPU cache).
 SCORE_CHUNK_SAMPLES = 2**16
+#: With every pixel scored (``score_all``), blocks of rows of about this many
+#: ``(candidate, pixel)`` samples (64 MiB of warped 16-channel float32 features).
+EVERY_PIXEL_CHUNK_SAMPLES = 2**20
 
 
 def select_depth_candidates(
@@ -40,6 +44,7 @@ def select_depth_candidates(
     keep_weight: float = 0.8,
     discontinuity: float = 1.0,
     best_views: int = 2,
+    score_all: bool | None = None,
 ) -> torch.Tensor:
     """Replace the upsampled depth at coarse depth discontinuities by the best-matching candidate.
 
@@ -55,8 +60,11 @@ def select_depth_candidates(
     chosen. The upsampled depth's score is multiplied by ``keep_weight`` (< 1 keeps it unless
     a neighbour matches clearly better) and the lowest score wins. Elsewhere the upsampled
     depth is returned unchanged. Scores are computed only at the flagged pixels and their
-    window, so the cost follows the length of the discontinuities, not the image size. Not
-    differentiable in the choice (an argmin); the chosen depth carries its gradient.
+    window, so the cost follows the length of the discontinuities, not the image size
+    (``score_all``: every pixel is scored and the choice kept at the flagged ones, the same
+    result at a cost that follows the image size, with shapes that do not depend on the
+    depths, as a graph exporter needs). Not differentiable in the choice (an argmin); the
+    chosen depth carries its gradient.
 
     ``coarse`` may have the size of ``upsampled`` (factor 1): one propagation pass at the
     same level, moving each boundary by up to ``radius`` pixels towards the better match.
@@ -77,6 +85,8 @@ def select_depth_candidates(
             is re-chosen, >= 0.
         best_views: number of best-matching source views averaged, >= 1 (at most ``N`` are
             used).
+        score_all: score every pixel instead of gathering the flagged ones; None: while a
+            graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`).
 
     Returns:
         ``(B, H, W)`` depth.
@@ -113,6 +123,10 @@ def select_depth_candidates(
         if factor > 1:
             spread = F.interpolate(spread[:, None], scale_factor=factor, mode="nearest")[:, 0]
         edge = spread > discontinuity * span
+    if is_tracing() if score_all is None else score_all:
+        return _select_every_pixel(upsampled, coarse, ref_features, views, ref, srcs, edge,
+                                   radius, box, keep_weight, best_views)
+    with torch.no_grad():
         if not bool(edge.any()):
             return upsampled
         scored = edge
@@ -141,6 +155,78 @@ def select_depth_candidates(
                        coarse.reshape(B, h * w).gather(1, coarse_at))
     flat = torch.cat([upsampled.reshape(B, HW), upsampled.new_zeros(B, 1)], 1)
     return flat.scatter(1, flagged, best.to(flat.dtype))[:, :HW].reshape(B, H, W)
+
+
+def _select_every_pixel(
+    upsampled: torch.Tensor,
+    coarse: torch.Tensor,
+    ref_features: torch.Tensor,
+    views: list[torch.Tensor],
+    ref: Camera,
+    srcs: Camera,
+    edge: torch.Tensor,
+    radius: int,
+    box: int,
+    keep_weight: float,
+    best_views: int,
+) -> torch.Tensor:
+    """:func:`select_depth_candidates` with every pixel scored: the candidates as
+    ``(B, K, H, W)`` maps (shifted slices of the replicate-padded coarse depth), scores from
+    whole-image warps, the box mean from shifted slices. The same choice at the flagged
+    pixels ``edge`` ``(B, H, W)``, without gathers or shapes that depend on values."""
+    B, H, W = upsampled.shape
+    h, w = coarse.shape[-2:]
+    factor, k = H // h, 2 * radius + 1
+    # the coarse k x k neighbours in row-major order (replicate padding = clamped indices)
+    padded = F.pad(coarse[:, None], (radius,) * 4, mode="replicate")[:, 0]
+    nb = torch.stack([padded[:, dy:dy + h, dx:dx + w] for dy in range(k) for dx in range(k)], 1)
+    if factor > 1:
+        nb = F.interpolate(nb, scale_factor=factor, mode="nearest")
+    cands = torch.cat([upsampled[:, None], nb.to(upsampled.dtype)], 1)  # (B, K, H, W)
+    with torch.no_grad():
+        cost = _every_pixel_cost(ref_features, views, ref, srcs, cands.detach(), best_views)
+        if box > 1:  # mean over the window inside the image, in float64 as _box_mean
+            r = box // 2
+            padded_cost = F.pad(cost.double(), (r,) * 4)
+            inside = F.pad(cost.new_ones(1, 1, H, W, dtype=torch.float64), (r,) * 4)
+            total, count = 0.0, 0.0
+            for dy in range(box):
+                for dx in range(box):
+                    total = total + padded_cost[:, :, dy:dy + H, dx:dx + W]
+                    count = count + inside[:, :, dy:dy + H, dx:dx + W]
+            cost = (total / count).to(cost.dtype)
+        cost = torch.cat([cost[:, :1] * keep_weight, cost[:, 1:]], 1)
+        choice = cost.argmin(1, keepdim=True)  # (B, 1, H, W)
+    best = cands.gather(1, choice)[:, 0]  # with gradient: the chosen depth carries it
+    return torch.where(edge, best, upsampled)
+
+
+def _every_pixel_cost(
+    ref_features: torch.Tensor,
+    views: list[torch.Tensor],
+    ref: Camera,
+    srcs: Camera,
+    depth: torch.Tensor,
+    best_views: int,
+) -> torch.Tensor:
+    """``(B, K, H, W)`` float32 scores of :func:`_best_views_cost` for candidate depths
+    ``depth`` ``(B, K, H, W)`` at every reference pixel, in blocks of rows of about
+    :data:`EVERY_PIXEL_CHUNK_SAMPLES` samples."""
+    B, K, H, W = depth.shape
+    ref_f = ref_features.float()
+    rows = max(1, min(H, EVERY_PIXEL_CHUNK_SAMPLES // max(1, B * K * W)))
+    per_view = []
+    for i, feat in enumerate(views):
+        rays, b = reference_rays(ref, srcs.view(i), depth.dtype, normalized=True)
+        blocks = []
+        for r0 in range(0, H, rows):
+            r1 = min(H, r0 + rows)
+            warped, valid = sample_along_rays(feat, rays[:, r0:r1], b, depth[:, :, r0:r1])
+            score = (warped.float() - ref_f[:, :, None, r0:r1]).square().mean(1)
+            blocks.append(score.masked_fill(~valid, float("inf")))
+        per_view.append(torch.cat(blocks, 2) if len(blocks) > 1 else blocks[0])
+    kept = min(best_views, len(views))
+    return torch.stack(per_view, 1).topk(kept, dim=1, largest=False).values.mean(1)
 
 
 def _flat_indices(mask: torch.Tensor) -> torch.Tensor:

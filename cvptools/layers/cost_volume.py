@@ -10,6 +10,7 @@ from torch import nn
 
 from cvptools._validation import check_batch, check_shape
 from cvptools.geometry.camera import Camera
+from cvptools.geometry.tracing import is_tracing
 from cvptools.geometry.warping import check_hypotheses, reference_rays, sample_along_rays
 
 __all__ = [
@@ -101,7 +102,9 @@ def variance_cost_volume(
     off each view is warped and accumulated in blocks of reference rows (about
     :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the CPU cache) into
     preallocated sums, and the last view finishes each block's variance at once; with autograd
-    on the whole volume is one block, computed out of place. Both give the same values.
+    on, and while a graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`:
+    one block keeps the graph small), the whole volume is one block, computed out of place.
+    Both give the same values.
 
     Args:
         ref_features: ``(B, C, H, W)`` reference features.
@@ -130,7 +133,7 @@ def variance_cost_volume(
     M = d_all.shape[1]
     ref_features = ref_features.contiguous()  # once, not per block, whatever its layout
     dtype, dev = ref_features.dtype, ref_features.device
-    inplace = not torch.is_grad_enabled()
+    inplace = not torch.is_grad_enabled() and not is_tracing()
     rows = _rows_per_block(B, M, H, W) if inplace else H
     if N == 0:  # the reference alone: variance 0 (or the released formula's f^2 - f^4)
         rf = ref_features.unsqueeze(2).expand(-1, -1, M, -1, -1)

@@ -92,13 +92,12 @@ class ResidualHypotheses(nn.Module):
                 depth.detach(), ref, srcs, self.pixel_radius, self.reduction
             )
             d = depth.detach()
-            wide = rng.span > d
-            if bool(wide.any()):
-                rng = SearchRange(
-                    torch.where(wide, 0.5 * d, rng.lower),
-                    torch.where(wide, 1.5 * d, rng.upper),
-                    rng.valid,
-                )
+            wide = rng.span > d  # no branch on its values: the same graph for every input
+            rng = SearchRange(
+                torch.where(wide, 0.5 * d, rng.lower),
+                torch.where(wide, 1.5 * d, rng.upper),
+                rng.valid,
+            )
         return residual_hypotheses(depth, rng.span, self.num_hypotheses), rng
 
 

@@ -10,21 +10,29 @@ blocks through the same interpreter.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from cvptools._validation import check_shape
 from cvptools.layers._bf16_conv3d import Conv3d, ConvTranspose3d
 
 __all__ = [
+    "BatchNormStats",
     "BlockSpec",
     "ConvBnReLU3d",
     "CostRegularization3D",
     "RegularizerOps",
     "per_sample_batch_stats",
 ]
+
+
+#: Fixed BatchNorm statistics for a regulariser: block name -> ``(mean, var)``, each ``(C,)``
+#: (the block's output channels), replacing that block's running statistics.
+BatchNormStats = Mapping[str, tuple[torch.Tensor, torch.Tensor]]
 
 
 def per_sample_batch_stats(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
@@ -129,13 +137,17 @@ class RegularizerOps(Protocol):
 class _ModuleOps:
     """:class:`RegularizerOps` of the module's own blocks (the plain forward)."""
 
-    def __init__(self, net: CostRegularization3D) -> None:
-        self.net = net
+    def __init__(self, net: CostRegularization3D, stats: BatchNormStats | None = None) -> None:
+        self.net, self.stats = net, stats
         # In-place skip additions save memory in inference; autograd needs the ReLU outputs.
         self.inplace = not torch.is_grad_enabled()
 
     def block(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        return getattr(self.net, name)(x)
+        if self.stats is None:
+            return getattr(self.net, name)(x)
+        conv, bn, act = getattr(self.net, name)
+        mean, var = self.stats[name]
+        return act(F.batch_norm(conv(x), mean, var, bn.weight, bn.bias, False, 0.0, bn.eps))
 
     def keep(self, name: str, x: torch.Tensor) -> torch.Tensor:
         return x
@@ -208,6 +220,19 @@ class CostRegularization3D(nn.Module):
         self.add_module(self.HEAD, Conv3d(base, 1, 3, padding=1))
         self.in_channels = in_channels
 
+    def check_stats(self, stats: BatchNormStats) -> None:
+        """``ValueError`` unless ``stats`` holds a ``(mean, var)`` pair of ``(C,)`` tensors,
+        ``var >= 0``, for each block (``C`` its output channels)."""
+        missing = [n for n in self.BLOCK_NAMES if n not in stats]
+        if missing:
+            raise ValueError(f"stats has no entry for blocks {missing}")
+        for name in self.BLOCK_NAMES:
+            c = getattr(self, name)[1].num_features
+            pair = stats[name]
+            if (len(pair) != 2 or any(not isinstance(t, torch.Tensor) or t.shape != (c,)
+                                      for t in pair)):
+                raise ValueError(f"stats[{name!r}] must be (mean, var) of shape ({c},)")
+
     def check_cost(self, cost: torch.Tensor) -> None:
         """``ValueError`` unless ``cost`` is ``(B, in_channels, M, H, W)`` with even ``M, H, W``."""
         check_shape(cost, "cost", ("B", self.in_channels, "M", "H", "W"))
@@ -243,7 +268,15 @@ class CostRegularization3D(nn.Module):
                 x = ops.head(x)
         return x
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:
-        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``."""
+    def forward(self, cost: torch.Tensor, stats: BatchNormStats | None = None) -> torch.Tensor:
+        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``.
+
+        Args:
+            cost: the cost volume.
+            stats: fixed statistics every BatchNorm normalises with instead of its own
+                (batch statistics in training, running ones in eval); None: its own.
+        """
         self.check_cost(cost)
-        return self.run(_ModuleOps(self), [cost])
+        if stats is not None:
+            self.check_stats(stats)
+        return self.run(_ModuleOps(self, stats), [cost])

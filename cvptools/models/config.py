@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from cvptools.engine import ENGINES
+from cvptools.engine.precision import PRECISION_NAMES
 from cvptools.geometry.sampling import plan_pyramid
 from cvptools.layers.pyramid import DEFAULT_FEATURE_CHANNELS
 from cvptools.models.legacy import LegacyOptions
@@ -16,14 +17,14 @@ __all__ = [
 ]
 
 #: Accepted values of :attr:`CVPConfig.precision`.
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = PRECISION_NAMES
 
 #: Coarsest pyramid levels kept in float32 when ``precision="bf16"`` (see CVPConfig).
 BF16_FLOAT32_LEVELS = 2
 #: Accepted values of :attr:`CVPConfig.upsampling`.
 UPSAMPLINGS = ("bicubic", "select")
 #: Accepted values of :attr:`CVPConfig.norm_stats`.
-NORM_STATS = ("running", "volume")
+NORM_STATS = ("running", "volume", "level")
 
 
 @dataclass
@@ -41,8 +42,11 @@ class CVPConfig:
             ``"min"``, ``"max"``).
         feature_channels: output channels of the 9 feature convs (last = feature dim ``F``).
         confidence_window: hypotheses summed for the confidence (4).
-        precision: ``"fp32"`` or ``"bf16"`` (autocast of the convolutions; warping, variance,
-            soft-argmax and geometry stay in float32). In bf16 the coarsest
+        precision: ``"auto"`` (bf16 where the device computes it natively: a CPU with AMX
+            or AVX512-BF16, a CUDA device with bfloat16; fp32 elsewhere, see
+            :func:`cvptools.engine.precision.resolve_precision`), ``"fp32"`` or ``"bf16"``
+            (autocast of the convolutions; warping, variance, soft-argmax and geometry stay
+            in float32; warns where bfloat16 is emulated). In bf16 the coarsest
             :data:`BF16_FLOAT32_LEVELS` levels (at most ``levels - 1``) still run in float32:
             the coarse plane sweep decides which match a pixel refines, and bf16 rounding of
             its features flips ambiguous matches; they are ~8% of the convolution work.
@@ -52,6 +56,11 @@ class CVPConfig:
             one regulariser serves plane-sweep and residual levels, whose cost volumes have
             different statistics, so a single running average fits neither well until
             training has converged; ``"volume"`` normalises every level as in training.
+            ``"level"``: fixed statistics calibrated per pyramid level on training scenes
+            (:func:`~cvptools.models.calibrate_level_stats`, stored with the weights in
+            ``CVPMVSNet.level_stats``): as accurate as ``"volume"`` where the calibration
+            fits, and the fast engine folds them into its convolutions and streams the
+            volume.
         upsampling: how a finer level gets its starting depth: ``"bicubic"`` (the paper) or
             ``"select"``: bicubic, then at coarse depth discontinuities the best-matching of
             the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
@@ -80,7 +89,7 @@ class CVPConfig:
     range_reduction: str = "mean"
     feature_channels: tuple[int, ...] = DEFAULT_FEATURE_CHANNELS
     confidence_window: int = 4
-    precision: str = "fp32"
+    precision: str = "auto"
     norm_stats: str = "running"
     upsampling: str = "bicubic"
     propagation_passes: int = 3

@@ -23,11 +23,14 @@ from cvptools._validation import (
     check_tensor,
 )
 from cvptools.engine import Engine, resolve_engine
+from cvptools.engine.precision import resolve_precision
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.epipolar import SearchRange
+from cvptools.geometry.tracing import is_tracing
 from cvptools.layers.candidates import select_depth_candidates
 from cvptools.layers.cost_volume import variance_cost_volume
 from cvptools.layers.hypotheses import ResidualHypotheses, upsample_depth
+from cvptools.layers.level_stats import LevelNormStats
 from cvptools.layers.pyramid import FeatureNet, image_pyramid
 from cvptools.layers.regression import soft_argmax_depth
 from cvptools.layers.regularization import CostRegularization3D
@@ -136,6 +139,9 @@ class CVPMVSNet(nn.Module):
         self.regularizer = (
             regularizer if regularizer is not None else CostRegularization3D(channels)
         )
+        # Per-level BatchNorm statistics for norm_stats="level" (empty until calibrated).
+        self.level_stats = (LevelNormStats(self.regularizer)
+                            if isinstance(self.regularizer, CostRegularization3D) else None)
         radius = self.numerics.residual_radius(cfg.pixel_radius, cfg.residual_hypotheses)
         self.residual = ResidualHypotheses(cfg.residual_hypotheses, radius, cfg.range_reduction)
 
@@ -146,7 +152,7 @@ class CVPMVSNet(nn.Module):
 
     # ------------------------------------------------------------------ helpers
     def _autocast(self, device: torch.device, low_precision: bool = True):
-        if low_precision and self.config.precision == "bf16":
+        if low_precision and resolve_precision(self.config.precision, device) == "bf16":
             return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
@@ -161,13 +167,16 @@ class CVPMVSNet(nn.Module):
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(
-        self, engine: Engine, cost: torch.Tensor, low_precision: bool = True
+        self, engine: Engine, cost: torch.Tensor, low_precision: bool = True, step: int = 0
     ) -> torch.Tensor:
-        """Logits ``(B, M, H, W)`` of a cost volume; with ``norm_stats="volume"`` in eval mode
-        every BatchNorm uses each sample's own statistics."""
-        volume_stats = self.config.norm_stats == "volume" and not self.training
+        """Logits ``(B, M, H, W)`` of a cost volume of pyramid step ``step`` (0 = coarsest).
+        In eval mode, with ``norm_stats="volume"`` every BatchNorm uses each sample's own
+        statistics, with ``"level"`` the calibrated ones of that step."""
+        norm = self.config.norm_stats if not self.training else "running"
+        stats = self.level_stats.level(step) if norm == "level" else None
         with self._autocast(cost.device, low_precision):
-            logits = engine.regularize(self.regularizer, cost, volume_stats=volume_stats)
+            logits = engine.regularize(self.regularizer, cost, volume_stats=norm == "volume",
+                                       stats=stats)
         return logits.to(_work_dtype(cost))
 
     def _residual_hypotheses(
@@ -202,10 +211,13 @@ class CVPMVSNet(nn.Module):
         :func:`~cvptools._validation.check_camera_matrices` (finite, last rows ``(0, 0, 0, 1)``
         and ``(0, 0, 1)``, positive focal lengths, an orthonormal rotation block with det +1).
         Costs one min/max reduction over the images and a check of ``B x V`` small matrices.
+        The checks of values (range, images, cameras) are skipped while a graph exporter
+        records (:func:`~cvptools.geometry.tracing.is_tracing`).
 
         Raises:
             ValueError: naming the argument (and, for cameras, the batch and view index).
         """
+        tracing = is_tracing()
         check_shape(images, "images", ("B", "V", 3, "H", "W"))
         B, V = images.shape[:2]
         if B < 1:
@@ -220,13 +232,16 @@ class CVPMVSNet(nn.Module):
             check_tensor(t, name)
             check_shape(t, name, ("B",))
             check_batch(B, t.shape[0], name)
-            check_positive(t, name)
-        if not bool((depth_max > depth_min).all()):
+            if not tracing:
+                check_positive(t, name)
+        if not tracing and not bool((depth_max > depth_min).all()):
             raise ValueError("depth_max must be greater than depth_min (are they swapped?)")
         check_same_device(
             ("images", images), ("intrinsics", intrinsics), ("extrinsics", extrinsics),
             ("depth_min", depth_min), ("depth_max", depth_max),
         )
+        if tracing:  # an exported graph cannot raise on its inputs' values
+            return
         check_image_range(images, "images")
         check_camera_matrices(intrinsics, extrinsics)
 
@@ -305,6 +320,13 @@ class CVPMVSNet(nn.Module):
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
         levels = self.check_size(H, W)
+        if self.config.norm_stats == "level" and not self.training and (
+                self.level_stats is None or self.level_stats.levels == 0):
+            raise ValueError(
+                "norm_stats='level' needs calibrated statistics (net.level_stats is empty): "
+                "run cvptools.models.calibrate_level_stats(net, samples) or use "
+                "norm_stats='volume'"
+            )
         cfg, opts = self.config, self.numerics
         engine = resolve_engine(cfg.engine, images.device)
         geo_dtype = torch.float32 if intrinsics.dtype != torch.float64 else torch.float64
@@ -350,10 +372,10 @@ class CVPMVSNet(nn.Module):
             if not passes:
                 del feats, ref_f, src_f
             del x
-            logits = self._regularize(engine, cost, lp)
+            logits = self._regularize(engine, cost, lp, step=levels - 1 - level)
             del cost
             depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
-            if level == levels - 1 and not self.training:
+            if level == levels - 1 and not self.training and not is_tracing():
                 self._warn_if_range_misses_scene(prob, depth_min, depth_max)
             if opts.confidence_window:
                 conf = truncated_window_confidence(prob, cfg.confidence_window)

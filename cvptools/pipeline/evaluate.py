@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +70,9 @@ __all__ = [
     "write_error_ply",
     "write_json",
 ]
+
+#: The stages :func:`point_cloud_metrics` reports to its ``progress``, in order.
+_METRIC_STAGES = ("reduce", "accuracy", "completeness")
 
 #: Thresholds (scene units) of the depth-map "share within" metrics.
 DEPTH_THRESHOLDS = (1.0, 2.0, 4.0)
@@ -488,6 +491,8 @@ def point_cloud_metrics(
     spacing: float | None = 0.2,
     max_dist: float = 20.0,
     seed: int = 0,
+    *,
+    progress: Callable[[str], None] | None = None,
 ) -> CloudMetrics:
     """Accuracy, completeness, overall and f-score of a reconstruction (module docstring).
 
@@ -500,6 +505,8 @@ def point_cloud_metrics(
         spacing: minimum spacing of the reduction (None = no reduction).
         max_dist: distances ``>= max_dist`` are outliers, dropped from the means.
         seed: seed of the reduction's visiting order.
+        progress: called with the name of each stage as it starts (``"reduce"``,
+            ``"accuracy"``, ``"completeness"``), e.g. to update a progress bar.
 
     Returns:
         A :class:`CloudMetrics`.
@@ -511,11 +518,15 @@ def point_cloud_metrics(
     recon = recon[np.isfinite(recon).all(1)]
     if not threshold > 0 or not max_dist > 0:
         raise ValueError(f"threshold and max_dist must be > 0, got {threshold}, {max_dist}")
+    step = progress if progress is not None else (lambda stage: None)
+    step("reduce")
     reduced = recon[reduce_min_spacing(recon, spacing, seed)] if spacing else recon
     in_mask = mask.contains(reduced) if mask is not None else np.ones(len(reduced), bool)
     above = above_plane(gt, plane) if plane is not None else np.ones(len(gt), bool)
     if len(gt) and len(reduced):
+        step("accuracy")
         acc_dist, _ = cKDTree(gt).query(reduced, k=1, distance_upper_bound=max_dist)
+        step("completeness")
         comp_dist, _ = cKDTree(reduced).query(gt, k=1, distance_upper_bound=max_dist)
     else:
         acc_dist, comp_dist = np.full(len(reduced), np.inf), np.full(len(gt), np.inf)
@@ -576,6 +587,7 @@ def evaluate_point_cloud(
     *,
     error_ply_prefix: str | os.PathLike | None = None,
     error_vmax: float | None = None,
+    progress: bool = False,
 ) -> CloudMetrics:
     """:func:`point_cloud_metrics` of two PLY files, optionally writing error-coloured PLYs.
 
@@ -590,23 +602,42 @@ def evaluate_point_cloud(
             its distance to the GT) and ``{prefix}_completeness.ply`` (GT coloured by its
             distance to the reconstruction).
         error_vmax: top of the colour scale (default ``4 * settings.threshold``).
+        progress: a tqdm bar over the stages after the files are read (reduction, accuracy,
+            completeness, error clouds), named after ``recon_ply``.
 
     Raises:
         TypeError: ``settings`` is not a :class:`CloudMetricSettings`.
         FileNotFoundError / ValueError: a missing or unreadable input file.
     """
+    from tqdm.auto import tqdm
+
     s = _check_settings(settings)
+    if not isinstance(progress, bool):
+        raise ValueError(f"progress must be True or False, got {progress!r}")
+    # The inputs are read (and checked) first, so an unreadable file is one line, no bar.
     mask = ObservationMask.from_mat(obs_mask) if obs_mask is not None else (
         BoxMask(np.asarray(bounds, dtype=np.float64)) if bounds is not None else None)
     P = load_plane(plane) if plane is not None else None
     gt = _read_points(gt_ply)
     recon = _read_points(recon_ply)
-    m = point_cloud_metrics(recon, gt, mask, P, s.threshold, s.spacing, s.max_dist, s.seed)
-    if error_ply_prefix is not None:
-        vmax = 4 * s.threshold if error_vmax is None else float(error_vmax)
-        prefix = str(error_ply_prefix)
-        write_error_ply(prefix + "_accuracy.ply", m.reduced, m.acc_dist, vmax, m.in_mask)
-        write_error_ply(prefix + "_completeness.ply", gt, m.comp_dist, vmax, m.above)
+    stages = [*_METRIC_STAGES] + (["error clouds"] if error_ply_prefix else [])
+    with tqdm(total=len(stages), desc=f"evaluate {Path(recon_ply).name}", unit="step",
+              disable=not progress) as bar:
+
+        def step(stage: str) -> None:
+            bar.update(stages.index(stage) - bar.n)
+            bar.set_postfix_str(stage)
+
+        m = point_cloud_metrics(recon, gt, mask, P, s.threshold, s.spacing, s.max_dist, s.seed,
+                                progress=step)
+        if error_ply_prefix is not None:
+            step("error clouds")
+            vmax = 4 * s.threshold if error_vmax is None else float(error_vmax)
+            prefix = str(error_ply_prefix)
+            write_error_ply(prefix + "_accuracy.ply", m.reduced, m.acc_dist, vmax, m.in_mask)
+            write_error_ply(prefix + "_completeness.ply", gt, m.comp_dist, vmax, m.above)
+        bar.update(len(stages) - bar.n)
+        bar.set_postfix_str("")
     return m
 
 
@@ -618,6 +649,7 @@ def evaluate_dtu(
     *,
     pattern: str | Sequence[str] | None = None,
     error_dir: str | os.PathLike | None = None,
+    progress: bool = False,
 ) -> dict:
     """DTU evaluation of several scans.
 
@@ -634,6 +666,7 @@ def evaluate_dtu(
             (``cvptools reconstruct``'s output) and then ``mvsnet{scan:03d}_l3.ply`` (the
             DTU / MVSNet name); pass one pattern to use only that name.
         error_dir: where to write error-coloured PLYs (``scan{n}_accuracy.ply``, ...).
+        progress: a tqdm bar per scan (see :func:`evaluate_point_cloud`).
 
     Returns:
         ``{"scans": {n: summary}, "mean": mean of each metric over the scans}``.
@@ -673,7 +706,8 @@ def evaluate_dtu(
     out = {}
     for n, (rec, stl, obs, pl) in jobs:
         prefix = None if error_dir is None else Path(error_dir) / f"scan{n}"
-        m = evaluate_point_cloud(rec, stl, obs, pl, None, settings, error_ply_prefix=prefix)
+        m = evaluate_point_cloud(rec, stl, obs, pl, None, settings, error_ply_prefix=prefix,
+                                 progress=progress)
         out[n] = m.summary()
     return {"scans": out, "mean": mean_summary(out.values())}
 

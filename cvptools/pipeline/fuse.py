@@ -232,6 +232,26 @@ def point_normals(camera: Camera, depth: torch.Tensor) -> torch.Tensor:
 
 
 # ------------------------------------------------------------------------------ input
+#: What :class:`DepthMapSet` reads in a scene's inference output.
+_EXPECTED = ("depth_est/", "confidence/", "images/", "cams/", "pair.txt")
+
+
+def _check_inference_output(root: Path) -> None:
+    """Refuse a folder that is not an inference output, saying what it expected and found."""
+    missing = [n for n in _EXPECTED if not (root / n.rstrip("/")).exists()]
+    if not missing:
+        return
+    found = sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())
+    shown = ", ".join(found[:8]) + (f" and {len(found) - 8} more" if len(found) > 8 else "")
+    text = (f"{root}: not an inference output: expected {', '.join(_EXPECTED)}; missing "
+            f"{', '.join(missing)}; found {shown or 'nothing'}")
+    if {"depth_est/", "confidence/"} <= set(missing) and (root / "images").is_dir():
+        text += (". This looks like an input scene: run `cvptools infer SCENE --out OUT` (or "
+                 "`cvptools reconstruct SCENE --out OUT`, which also fuses) and fuse "
+                 "OUT/SCENE")
+    raise FileNotFoundError(text)
+
+
 class DepthMapSet:
     """The depth maps, confidences, cameras and images of one scene's inference output.
 
@@ -241,22 +261,30 @@ class DepthMapSet:
     image) are rescaled to the depth map with the half-pixel rule and the image resized.
 
     Raises:
-        FileNotFoundError: a missing folder or file (naming it).
+        FileNotFoundError: a missing folder or file, naming what was expected and what the
+            folder holds (an input scene given instead of its inference output is named
+            as such).
         ValueError: malformed files or mismatched sizes.
     """
 
     def __init__(self, root: str | os.PathLike, cache_size: int = 4) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
-            raise FileNotFoundError(f"{self.root}: no such folder")
+            raise FileNotFoundError(f"{self.root}: no such folder (expected one scene's "
+                                    "inference output, OUT/SCENE)")
+        _check_inference_output(self.root)
         self.pairs = read_pair_txt(self.root / "pair.txt")
         self.view_ids = sorted(self.pairs)
         self._images: dict[int, Path] = {}
         for vid in self.view_ids:
             for key, p in self._files(vid).items():
                 if not p.is_file():
-                    hint = (" (inference unfinished? run cvptools infer again to resume)"
-                            if key in ("depth", "confidence") else "")
+                    hint = ""
+                    if key in ("depth", "confidence"):
+                        have = len(list(p.parent.glob("*.pfm")))
+                        hint = (f" ({p.parent} holds {have} of the {len(self.view_ids)} "
+                                "views of pair.txt: inference unfinished? run cvptools "
+                                "infer again to resume)")
                     raise FileNotFoundError(f"{p}: missing for view {vid}{hint}")
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[int, tuple[torch.Tensor, Camera]] = OrderedDict()
@@ -431,8 +459,7 @@ def fuse_depth_maps(
     comment = (f"cvptools fuse conf>{params.conf} reproj<{params.reproj_px}px "
                f"rel<{params.rel_depth} views>={params.min_views}")
     with PlyWriter(out_ply, normals=normals, colors=True, comment=comment) as writer:
-        for ref in tqdm(refs, desc=f"fuse {maps.name}", unit="view", disable=not progress,
-                        leave=False):
+        for ref in tqdm(refs, desc=f"fuse {maps.name}", unit="view", disable=not progress):
             depth, cam = maps.depth_and_camera(ref)
             depth = depth.to(device, dtype)
             cam = cam.to(device=device, dtype=dtype)

@@ -87,6 +87,7 @@ __all__ = [
     "InputPlan",
     "InferenceResult",
     "bundled_weights_path",
+    "describe_execution",
     "discover_scenes",
     "distributed_env",
     "infer_scene",
@@ -135,6 +136,24 @@ def distributed_env() -> tuple[int, int, int]:
     return rank, world, local
 
 
+def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
+    """One line saying how ``model`` runs on ``device``: the device (for a CPU its model,
+    torch's CPU capability and whether bfloat16 is native), the threads, the precision and
+    the engine ``model.config`` resolve to there, e.g. ``"cpu (AMD EPYC 7B13, torch CPU
+    capability AVX2, bf16 emulated), 2 threads, fp32, fast engine"``."""
+    from cvptools.engine import resolve_engine
+    from cvptools.engine.precision import describe_cpu, resolve_precision
+
+    device = torch.device(device)
+    where = f"cpu ({describe_cpu()}), {torch.get_num_threads()} threads" \
+        if device.type == "cpu" else str(device)
+    if device.type == "cuda" and torch.cuda.is_available():
+        where += f" ({torch.cuda.get_device_name(device)})"
+    precision = resolve_precision(model.config.precision, device)
+    engine = resolve_engine(model.config.engine, device).name
+    return f"{where}, {precision}, {engine} engine, norm_stats={model.config.norm_stats}"
+
+
 def resolve_device(name: str | torch.device | None = "auto", local_rank: int = 0) -> torch.device:
     """The torch device for ``name``: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``.
 
@@ -177,7 +196,7 @@ def load_model(
     legacy: bool = False,
     levels: int | str = "auto",
     planes: int | None = None,
-    precision: str = "fp32",
+    precision: str = "auto",
     device: torch.device | str = "cpu",
     upsampling: str | None = None,
 ) -> CVPMVSNet:
@@ -193,7 +212,8 @@ def load_model(
         planes: coarse fronto-parallel planes ``M`` (even). None: 96 (the paper's evaluation
             setting), except in legacy numerics, where the checkpoint's own count is kept (48
             for released checkpoints).
-        precision: ``"fp32"`` or ``"bf16"``.
+        precision: ``"auto"`` (bf16 where the device computes it natively, else fp32),
+            ``"fp32"`` or ``"bf16"`` (:attr:`CVPConfig.precision`).
         device: where the network runs.
         upsampling: :attr:`CVPConfig.upsampling` (``"bicubic"``, the paper's, or
             ``"select"``); None keeps the checkpoint's (``"select"`` for the bundled weights).
@@ -703,8 +723,7 @@ def infer_scene(
             meta["timing"] = previous_timing
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
     result = InferenceResult(scene.name, out_dir, plan)
-    bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0),
-               leave=False)
+    bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0))
     (th, tw), crop_box = plan.resized, plan.crop
     for vid in bar:
         paths = view_paths(out_dir, vid)

@@ -67,7 +67,8 @@ class ReconstructSettings:
     Attributes:
         infer: the inference settings (views, size, crop, device, resumption, progress;
             :class:`~cvptools.pipeline.infer.InferSettings`). Fusion runs on the same device
-            (the CPU when ``infer.device`` is None) and shows progress alike.
+            (the CPU when ``infer.device`` is None); fusion and evaluation show progress bars
+            when inference does.
         fusion: fusion thresholds; None = the ``dtu`` preset, or ``synthetic`` for scenes with
             a ``scene.json``.
         evaluate: compute metrics where ground truth exists.
@@ -246,7 +247,8 @@ def reconstruct_scene(
                     raise ValueError(f"{synthetic_meta}: not valid JSON") from None
             eval_dir.mkdir(parents=True, exist_ok=True)
             m = evaluate_point_cloud(ply, gt_ply, bounds=bounds, settings=metric,
-                                     error_ply_prefix=eval_dir / "cloud")
+                                     error_ply_prefix=eval_dir / "cloud",
+                                     progress=settings.infer.progress)
             report.cloud = m.summary()
         elif dtu_eval is not None and _dtu_scan(scene.name) is not None:
             n = _dtu_scan(scene.name)
@@ -256,6 +258,7 @@ def reconstruct_scene(
                 ply, root / "Points" / "stl" / f"stl{n:03d}_total.ply",
                 root / "ObsMask" / f"ObsMask{n}_10.mat", root / "ObsMask" / f"Plane{n}.mat",
                 settings=metric, error_ply_prefix=eval_dir / "cloud",
+                progress=settings.infer.progress,
             )
             report.cloud = m.summary()
         report.eval_seconds = time.perf_counter() - t0

@@ -20,6 +20,7 @@ __all__ = [
     "TrainConfig",
     "DATASETS",
     "TRAIN_PRECISIONS",
+    "VAL_NORM_STATS",
     "DEVICES",
     "add_config_arguments",
     "config_from_args",
@@ -34,6 +35,8 @@ DATASETS = ("dtu", "mvsnet", "synthetic", "planes")
 #: :mod:`cvptools.layers._bf16_conv3d`); ``amp`` (CUDA float16 autocast of the convolutions
 #: with a gradient scaler); ``fp64`` (exactness checks).
 TRAIN_PRECISIONS = ("fp32", "bf16", "amp", "fp64")
+#: Accepted values of :attr:`TrainConfig.val_norm_stats`.
+VAL_NORM_STATS = ("running", "volume")
 #: ``auto`` = CUDA when available, else CPU.
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -90,6 +93,8 @@ class TrainConfig:
             (and so of ``best.pt``'s choice) and of the exported ``model.pt``: ``"running"``
             (running averages, as released) or ``"volume"`` (each cost volume's own, see
             :attr:`cvptools.models.CVPConfig.norm_stats`). Training steps are unaffected.
+            (``"level"`` statistics are calibrated after training, on the trained weights:
+            :func:`cvptools.models.calibrate_level_stats`.)
         init_weights: fresh runs only: start from these network weights instead of a random
             initialisation (fine-tuning): a file written by :meth:`CVPMVSNet.save` (e.g. a
             run's ``model.pt``), a training checkpoint, or ``"bundled"`` for the package's
@@ -153,10 +158,8 @@ class TrainConfig:
         need(self.precision in TRAIN_PRECISIONS,
              f"precision must be one of {TRAIN_PRECISIONS}, got {self.precision!r}")
         need(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
-        from cvptools.models.config import NORM_STATS
-
-        need(self.val_norm_stats in NORM_STATS,
-             f"val_norm_stats must be one of {NORM_STATS}, got {self.val_norm_stats!r}")
+        need(self.val_norm_stats in VAL_NORM_STATS,
+             f"val_norm_stats must be one of {VAL_NORM_STATS}, got {self.val_norm_stats!r}")
         need(self.dtu_light in ("random", "all") + tuple(str(i) for i in range(7)),
              f"dtu_light must be 'random', 'all' or 0..6, got {self.dtu_light!r}")
         for name in ("height", "width", "levels", "num_views", "batch_size", "accumulate",

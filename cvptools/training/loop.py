@@ -320,6 +320,8 @@ class Trainer:
         src = CVPMVSNet.load(path)  # FileNotFoundError / ValueError naming the file
         try:
             self.net.load_state_dict(src.state_dict())
+            if self.net.level_stats is not None:  # calibrated for the old weights only
+                self.net.level_stats.clear()
         except RuntimeError:
             raise ValueError(
                 f"init_weights {path}: its network (feature channels "
@@ -544,7 +546,7 @@ class Trainer:
         from tqdm import tqdm
 
         bar = tqdm(total=num_batches, desc="validation", disable=not self.progress,
-                   dynamic_ncols=True, file=sys.stderr, leave=False)
+                   dynamic_ncols=True, file=sys.stderr)
         loss_sum = torch.zeros(2, dtype=torch.float64)
         try:
             for k in range(num_batches):

@@ -117,8 +117,18 @@ def _main_error(capsys, *args) -> str:
 
 def test_fuse_of_unfinished_inference(tmp_path, capsys):
     scene = make_scene(tmp_path / "s")
+    (scene / "depth_est").mkdir()
+    (scene / "confidence").mkdir()
     err = _main_error(capsys, "fuse", scene, "--out", tmp_path / "c.ply", "--quiet")
     assert "depth_est" in err and "00000000.pfm" in err and "resume" in err
+    assert not (tmp_path / "c.ply").exists()
+
+
+def test_fuse_of_an_input_scene(tmp_path, capsys):
+    scene = make_scene(tmp_path / "s")
+    err = _main_error(capsys, "fuse", scene, "--out", tmp_path / "c.ply", "--quiet")
+    assert "not an inference output" in err and "missing depth_est/, confidence/" in err
+    assert "input scene" in err and "cvptools infer" in err
     assert not (tmp_path / "c.ply").exists()
 
 

@@ -188,3 +188,25 @@ def test_atomic_write_on_a_full_disk_names_the_file(tmp_path, monkeypatch, fn):
         getattr(atomic, fn)(tmp_path / "a.txt", "hello")
     assert info.value.errno == errno.ENOSPC and str(tmp_path / "a.txt") in str(info.value)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_adapt_out_is_an_existing_folder(tmp_path, capsys):
+    scene = make_scene(tmp_path / "s")
+    (tmp_path / "dir").mkdir()
+    line = one_line(capsys, ["adapt", scene, "--out", tmp_path / "dir", "--steps", "1",
+                             "--quiet"], str(tmp_path / "dir"))
+    assert "Traceback" not in line
+    assert list((tmp_path / "dir").iterdir()) == []
+
+
+def test_mvs2colmap_on_a_scene_that_was_never_inferred(tmp_path, capsys):
+    scene = make_scene(tmp_path / "s")  # an input scene: no depth_est/ to convert
+    one_line(capsys, ["mvs2colmap", scene, tmp_path / "ws", "--quiet"], str(scene))
+    assert not (tmp_path / "ws").exists()
+
+
+def test_export_onnx_into_an_existing_folder(tmp_path, capsys):
+    (tmp_path / "dir.onnx").mkdir()
+    one_line(capsys, ["export", "--onnx", tmp_path / "dir.onnx", "--size", "160x128",
+                      "--views", "3"], str(tmp_path / "dir.onnx"))
+    assert list((tmp_path / "dir.onnx").iterdir()) == []

@@ -180,3 +180,79 @@ def test_folder_instead_of_file(tmp_path):
         write_ply(tmp_path, np.zeros((1, 3)))
     with pytest.raises(IsADirectoryError, match="is a folder"):
         read_ply(tmp_path)
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian"])
+@pytest.mark.parametrize("ctype", ["float", "double"])
+def test_binary_float_colours_read_back_as_floats(tmp_path, fmt, ctype):
+    # Hand-packed records: x y z float, then float/double colours 0.5 0.25 1.0.
+    e = "<" if fmt == "binary_little_endian" else ">"
+    c = "f" if ctype == "float" else "d"
+    header = (f"ply\nformat {fmt} 1.0\nelement vertex 2\n{XYZ}property {ctype} red\n"
+              f"property {ctype} green\nproperty {ctype} blue\nend_header\n").encode()
+    rows = [(1.0, 2.0, 3.0, 0.5, 0.25, 1.0), (4.0, 5.0, 6.0, 0.0, 1.0, 0.125)]
+    body = b"".join(struct.pack(f"{e}3f3{c}", *r) for r in rows)
+    path = tmp_path / "f.ply"
+    path.write_bytes(header + body)
+    cloud = read_ply(path)
+    assert cloud["rgb"].dtype == np.dtype(c).newbyteorder("=")
+    np.testing.assert_array_equal(cloud["rgb"], [r[3:] for r in rows])
+    np.testing.assert_array_equal(cloud["xyz"], [r[:3] for r in rows])
+
+
+def test_float_colours_written_as_documented_bytes(tmp_path):
+    # The writer stores floats in [0, 1] as uchar round(255 c): 0.5 -> 128, 0.25 -> 64.
+    write_ply(tmp_path / "c.ply", np.zeros((1, 3)), np.array([[0.5, 0.25, 1.0]]))
+    rgb = read_ply(tmp_path / "c.ply")["rgb"]
+    assert rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb, [[128, 64, 255]])
+    np.testing.assert_allclose(rgb / 255.0, [[0.5, 0.25, 1.0]], atol=0.5 / 255)
+
+
+# --------------------------------------------------------------------------- plyfile
+# An independent implementation of the format, when installed: files it writes read back
+# the same here, and files written here read the same there.
+@pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
+@pytest.mark.parametrize("byte_order", ["<", ">"])
+def test_reads_what_plyfile_writes(tmp_path, text, byte_order):
+    plyfile = pytest.importorskip("plyfile", reason="plyfile is not installed")
+    rng = np.random.default_rng(3)
+    n = 50
+    v = np.zeros(n, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("nx", "f4"), ("ny", "f4"),
+                           ("nz", "f4"), ("red", "f4"), ("green", "f4"), ("blue", "f4"),
+                           ("quality", "f8"), ("flags", "i2")])
+    for k in ("x", "y", "z", "nx", "ny", "nz"):
+        v[k] = rng.normal(size=n) * 100
+    for k in ("red", "green", "blue"):
+        v[k] = rng.choice([0.0, 0.25, 0.5, 1.0], size=n)
+    v["quality"] = rng.normal(size=n)
+    v["flags"] = rng.integers(-1000, 1000, size=n)
+    face = np.zeros(2, dtype=[("vertex_indices", "i4", (3,))])
+    face["vertex_indices"] = [[0, 1, 2], [2, 3, 4]]
+    path = tmp_path / "p.ply"
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"),
+                     plyfile.PlyElement.describe(face, "face")],
+                    text=text, byte_order=byte_order).write(str(path))
+    cloud = read_ply(path)
+    np.testing.assert_array_equal(cloud["xyz"], np.stack([v["x"], v["y"], v["z"]], 1))
+    np.testing.assert_array_equal(cloud["rgb"], np.stack([v["red"], v["green"], v["blue"]], 1))
+    assert cloud["rgb"].dtype.kind == "f"  # 0.5, 0.25, 1.0 stay floats, not [0 0 1]
+    np.testing.assert_array_equal(cloud["normals"], np.stack([v["nx"], v["ny"], v["nz"]], 1))
+    np.testing.assert_array_equal(cloud["properties"]["quality"], v["quality"])
+    np.testing.assert_array_equal(cloud["properties"]["flags"], v["flags"])
+
+
+def test_plyfile_reads_what_the_streaming_writer_writes(tmp_path):
+    plyfile = pytest.importorskip("plyfile", reason="plyfile is not installed")
+    rng = np.random.default_rng(4)
+    xyz = rng.normal(size=(30, 3)).astype(np.float32)
+    nrm = rng.normal(size=(30, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, size=(30, 3), dtype=np.uint8)
+    with PlyWriter(tmp_path / "w.ply", comment="two chunks") as w:
+        w.write(xyz[:11], rgb[:11], nrm[:11])
+        w.write(xyz[11:], rgb[11:], nrm[11:])
+    v = plyfile.PlyData.read(str(tmp_path / "w.ply"))["vertex"].data
+    assert len(v) == 30
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), xyz)
+    np.testing.assert_array_equal(np.stack([v["nx"], v["ny"], v["nz"]], 1), nrm)
+    np.testing.assert_array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), rgb)

@@ -82,7 +82,8 @@ def _small_inputs():
 
 
 def test_key_table_is_a_bijection_onto_the_network():
-    ours = CVPMVSNet().state_dict()
+    # Every trained tensor; the per-level BatchNorm statistics are cvptools' own calibration.
+    ours = [k for k in CVPMVSNet().state_dict() if not k.startswith("level_stats.")]
     assert len(RELEASED_KEY_MAP) == 80
     assert sorted(RELEASED_KEY_MAP.values()) == sorted(ours)
     assert sorted(RELEASED_KEY_MAP) == sorted(_released_state())

@@ -98,3 +98,37 @@ def test_missing_reconstruction_names_the_argument_and_the_cli_its_flag(dtu_root
                  str(tmp_path / "empty"), "--scans", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--pattern)" in err and "pattern=" not in err, err
+
+
+def test_progress_bar_counts_the_stages_and_leaves_the_metrics_alone(dtu_root, tmp_path,
+                                                                     capsys):
+    rec = _recon(tmp_path / "rec", "scan1.ply")
+    quiet = evaluate_dtu(rec, dtu_root, [1])
+    capsys.readouterr()
+    shown = evaluate_dtu(rec, dtu_root, [1], progress=True)
+    err = capsys.readouterr().err
+    # reduce, accuracy, completeness: the bar ends full and stays on screen.
+    assert "evaluate scan1.ply" in err and "3/3" in err
+    assert shown == quiet
+    assert shown["scans"][1]["accuracy"] == pytest.approx(SHIFT["scan1.ply"])
+
+
+def test_cli_scene_of_a_dtu_scan_names_the_dtu_flags(tmp_path, capsys):
+    rec = _recon(tmp_path / "rec", "scan1.ply")
+    scan = tmp_path / "dtu_test" / "scan1"
+    (scan / "images").mkdir(parents=True)
+    assert main(["evaluate", "--ply", str(rec / "scan1.ply"), "--scene", str(scan)]) == 2
+    err = capsys.readouterr().err
+    assert "--dtu-root" in err and "--scans 1" in err and "stl001_total.ply" in err
+    assert main(["evaluate", "--ply", str(rec / "scan1.ply"), "--scene", str(tmp_path)]) == 2
+    assert "--gt GT.ply" in capsys.readouterr().err
+
+
+def test_cli_quiet_and_json_path(dtu_root, tmp_path, capsys):
+    rec = _recon(tmp_path / "rec", "scan1.ply")
+    out = tmp_path / "m.json"
+    assert main(["evaluate", "--dtu-root", str(dtu_root), "--recon-dir", str(rec), "--scans",
+                 "1", "--quiet", "--json", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and f"metrics -> {out}" in cap.out
+    assert json.loads(out.read_text())["dtu"]["scans"]["1"]["accuracy"] == pytest.approx(0.1)

@@ -9,7 +9,14 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from cvptools.data.io import read_cam_txt, read_image, read_pfm, write_cam_txt, write_image
+from cvptools.data.io import (
+    read_cam_txt,
+    read_image,
+    read_pfm,
+    write_cam_txt,
+    write_image,
+    write_pfm,
+)
 from cvptools.data.ply import read_ply
 from cvptools.geometry.camera import Camera, scale_intrinsics
 from cvptools.pipeline.evaluate import BoxMask, point_cloud_metrics
@@ -186,3 +193,40 @@ def test_fuse_depth_maps_refuses_swapped_arguments(tmp_path):
     with pytest.raises(TypeError, match="params must be a FusionParams"):
         fuse_depth_maps(tmp_path, tmp_path / "c.ply", QUIET)
     assert FuseSettings(device="cpu").device == torch.device("cpu")
+
+
+def _input_scene(root, views=2):
+    """A scene folder as `cvptools synth` writes it, without any inference output."""
+    K = np.array([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
+    for v in range(views):
+        write_image(root / "images" / f"{v:08d}.png", np.zeros((24, 32, 3)))
+        write_cam_txt(root / "cams" / f"{v:08d}_cam.txt", K, np.eye(4), 400.0, 2.5)
+    (root / "depths").mkdir()
+    (root / "pair.txt").write_text(f"{views}\n0\n1 1 1.0\n1\n1 0 1.0\n")
+    return root
+
+
+def test_an_input_scene_is_named_as_such(tmp_path, capsys):
+    from cvptools.cli import main
+
+    scene = _input_scene(tmp_path / "scene_20000")
+    with pytest.raises(FileNotFoundError) as err:
+        fuse_depth_maps(scene, tmp_path / "c.ply", settings=QUIET)
+    text = str(err.value)
+    # What it expected, what is missing, what it found, and what to run instead.
+    assert "expected depth_est/, confidence/, images/, cams/, pair.txt" in text
+    assert "missing depth_est/, confidence/" in text
+    assert "found cams/, depths/, images/, pair.txt" in text
+    assert "input scene" in text and "cvptools infer" in text
+    assert main(["fuse", str(scene), "--out", str(tmp_path / "c.ply")]) == 2
+    assert "input scene" in capsys.readouterr().err
+    assert not (tmp_path / "c.ply").exists()
+
+
+def test_unfinished_inference_counts_the_views_found(tmp_path):
+    scene = _input_scene(tmp_path / "out" / "s")
+    for sub in ("depth_est", "confidence"):
+        write_pfm(scene / sub / "00000000.pfm", np.ones((24, 32), np.float32))
+    with pytest.raises(FileNotFoundError, match=r"00000001\.pfm: missing for view 1 .*holds 1 "
+                                                r"of the 2 views.*resume"):
+        fuse_depth_maps(scene, tmp_path / "c.ply", settings=QUIET)

@@ -204,7 +204,11 @@ def test_init_weights_fine_tunes_from_a_saved_network(tmp_path):
     bundled = Trainer(tiny_cfg(init_weights="bundled"), tmp_path / "c", progress=False,
                       quiet=True)
     bundled._setup()
-    assert not differing(bundled.net.state_dict(), CVPMVSNet.pretrained().state_dict())
+    # every trained tensor; the per-level statistics calibrated for the bundled weights are
+    # dropped (they do not fit the weights once training changes them)
+    assert differing(bundled.net.state_dict(), CVPMVSNet.pretrained().state_dict()) == [
+        "level_stats.mean", "level_stats.var"]
+    assert bundled.net.level_stats.levels == 0
     missing = Trainer(tiny_cfg(init_weights=str(tmp_path / "nope.pt")), tmp_path / "d",
                       progress=False, quiet=True)
     with pytest.raises(FileNotFoundError, match="nope.pt"):
