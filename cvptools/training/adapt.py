@@ -41,9 +41,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -64,6 +62,7 @@ from cvptools.training.checkpoint import (
 from cvptools.training.datasets import GlobalBatchSampler, derive_seed
 from cvptools.training.metrics import MetricsLogger
 from cvptools.training.selfsup import OCCLUSION_MODES, SelfSupWeights, selfsup_loss
+from cvptools.training.signals import GracefulStop
 
 __all__ = [
     "AdaptConfig",
@@ -312,7 +311,7 @@ def pseudo_labels_for_view(
     return target.view(H, W), keep.view(H, W)
 
 
-class Adapter:
+class Adapter(GracefulStop):
     """Runs a self-supervised adaptation (see the module docstring).
 
     Args:
@@ -380,7 +379,7 @@ class Adapter:
         self.quiet = quiet
         self.install_signals = install_signals
         self._stop: str | None = None
-        self._old: dict = {}
+        self._old_handlers: dict = {}
 
     @staticmethod
     def _merge(saved: AdaptConfig, changes: dict) -> AdaptConfig:
@@ -401,23 +400,6 @@ class Adapter:
 
             tqdm.write(" ".join(str(a) for a in args), file=sys.stderr)
 
-    def _on_signal(self, signum, _frame) -> None:
-        if self._stop is not None:
-            raise KeyboardInterrupt
-        self._stop = signal.Signals(signum).name
-        self._print(f"{self._stop} received: finishing the step and writing last.pt "
-                    "(send again to abort at once)")
-
-    def _install(self) -> None:
-        if not self.install_signals or threading.current_thread() is not threading.main_thread():
-            return
-        for s in (signal.SIGINT, signal.SIGTERM):
-            self._old[s] = signal.signal(s, self._on_signal)
-
-    def _uninstall(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-        self._old.clear()
 
     def _load_data(self) -> None:
         from cvptools.data.datasets import SceneDataset

@@ -35,7 +35,6 @@ import contextlib
 import math
 import signal
 import sys
-import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -71,6 +70,7 @@ from cvptools.training.distributed import (
     init_distributed,
 )
 from cvptools.training.metrics import DepthMetricSums, MetricsLogger, threshold_key
+from cvptools.training.signals import GracefulStop
 
 __all__ = ["Trainer", "TrainResult", "TrainNet", "RESUME_MUTABLE", "train", "build_model",
            "resolve_resume", "TrainingDiverged", "MAX_SKIPPED_STEPS"]
@@ -153,7 +153,7 @@ def resolve_resume(out_dir: Path, resume: str | None) -> Path | None:
     return path
 
 
-class Trainer:
+class Trainer(GracefulStop):
     """Trains :class:`CVPMVSNet` with the recipe of a :class:`TrainConfig`.
 
     Args:
@@ -328,25 +328,6 @@ class Trainer:
                 f"{list(src.config.feature_channels)}) does not match this run's "
                 f"({list(self.net.config.feature_channels)})"
             ) from None
-
-    # ------------------------------------------------------------------ signals
-    def _on_signal(self, signum, _frame) -> None:
-        if self._stop is not None:  # second signal: give up at once (files stay consistent)
-            raise KeyboardInterrupt
-        self._stop = signal.Signals(signum).name
-        self._print(f"{self._stop} received: finishing the step and writing last.pt "
-                    "(send again to abort at once)")
-
-    def _install(self) -> None:
-        if not self.install_signals or threading.current_thread() is not threading.main_thread():
-            return
-        for s in (signal.SIGINT, signal.SIGTERM):
-            self._old_handlers[s] = signal.signal(s, self._on_signal)
-
-    def _uninstall(self) -> None:
-        for s, h in self._old_handlers.items():
-            signal.signal(s, h)
-        self._old_handlers.clear()
 
     # ------------------------------------------------------------------ checkpoints
     def _save(self, name: str, val_done: bool) -> None:
