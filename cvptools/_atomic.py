@@ -21,6 +21,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 __all__ = [
+    "make_folder",
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -79,6 +80,24 @@ def fsync_folder(folder: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def make_folder(folder: str | os.PathLike) -> Path:
+    """Create ``folder`` and its missing parents (nothing when it exists).
+
+    Raises:
+        NotADirectoryError: ``folder`` or one of its parents is a file; the message names it
+            (``mkdir`` would only say "File exists" or "Not a directory").
+        OSError: from the file system (a missing permission, a full disk).
+    """
+    folder = Path(folder)
+    for part in (folder, *folder.parents):
+        if part.exists():
+            if not part.is_dir():
+                raise NotADirectoryError(f"{part}: is a file, not a folder (needed for {folder})")
+            break
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
@@ -92,7 +111,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         OSError: from the file system (a full disk, a missing permission, ``path`` a folder).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)
     if path.is_dir():
         raise IsADirectoryError(f"{path}: is a folder; give a file name")
     fd, tmp = tempfile.mkstemp(

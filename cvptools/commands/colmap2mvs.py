@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cvptools.commands._common import add_overwrite_and_quiet
+
 __all__ = ["register", "run", "FLAGS"]
 
 #: Library argument names of :func:`cvptools.data.colmap.colmap_to_mvsnet` -> this command's
@@ -39,9 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--relax", type=float, default=0.1,
                    help="relative margin on the 1%%..99%% sparse-depth range (fraction of the "
                         "depth; default 0.1)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing scene in OUT")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_overwrite_and_quiet(p, "scene in OUT")
     p.set_defaults(func=run)
 
 

@@ -6,6 +6,8 @@ import argparse
 import re
 import sys
 
+from cvptools.commands._common import add_overwrite_and_quiet
+
 __all__ = ["register", "run", "FLAGS", "FORMATS", "parse_size"]
 
 #: Library argument names of the importers -> this command's flags, for their messages.
@@ -71,8 +73,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-range", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="strecha: one depth range for every view (the set's unit, metres), "
                         "instead of the rig rule")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing scene in OUT")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_overwrite_and_quiet(p, "scene in OUT")
     p.set_defaults(func=run)
 
 

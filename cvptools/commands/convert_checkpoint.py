@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from cvptools.cli import CLIError
+from cvptools.commands._common import add_force_argument, refuse_existing_output
 
 __all__ = ["register", "run"]
 
@@ -38,7 +39,7 @@ def register(subparsers) -> None:
         help="fronto-parallel planes at the coarsest level, an even count (default 48, as "
              "released)",
     )
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
@@ -60,8 +61,7 @@ def run(args: argparse.Namespace) -> int:
     src, dst = Path(args.src), Path(args.dst)
     if not src.is_file():
         raise FileNotFoundError(f"checkpoint not found: {src}")
-    if dst.exists() and not args.force:
-        raise CLIError(f"{dst} exists; pass --force to overwrite it")
+    refuse_existing_output(dst, args.force)
     levels = _levels(str(args.levels))
     net = convert_released_checkpoint(
         src, dst, legacy=bool(args.legacy), levels=levels, coarse_planes=args.coarse_planes

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from cvptools.cli import CLIError, check_output_file, flag_errors
+from cvptools.commands._common import add_force_argument, refuse_existing_output
 
 __all__ = ["register", "run", "EXPORT_FLAGS"]
 
@@ -38,7 +39,7 @@ def register(subparsers) -> None:
                         "default: the bundled weights cvptools/weights/cvp_synthetic.pt")
     p.add_argument("--opset", type=int, default=None,
                    help="ONNX opset (>= 16, for GridSample; default 18)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    add_force_argument(p)
     p.set_defaults(func=run)
 
 
@@ -50,8 +51,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--views must be >= 2 (a reference and a source view), got {args.views}")
     out = Path(args.onnx)
     check_output_file(out, "--onnx")
-    if out.exists() and not args.force:
-        raise CLIError(f"{out} exists; pass --force to overwrite it")
+    refuse_existing_output(out, args.force)
     from cvptools.pipeline.export_onnx import DEFAULT_OPSET, export_onnx
     from cvptools.pipeline.infer import load_model
 

@@ -24,7 +24,7 @@ MODEL_FLAGS = {
 #: :func:`add_input_arguments`.
 INPUT_FLAGS = {
     "num_views": "--views", "size": "--size", "crop": "--crop", "overwrite": "--overwrite",
-    "device": "--device",
+    "device": "--device", "range_check": "--no-range-check",
 }
 
 _DESCRIPTION = """\
@@ -42,6 +42,11 @@ handles the views r::world_size; only rank 0 prints.
 Sizes not divisible by 2^levels are cropped to the largest size that is (centred by default,
 see --crop), with the principal point shifted accordingly; --size resizes first (intrinsics
 rescaled with the half-pixel rule).
+
+After each view, a range check tests whether the depth sits at a photometric minimum of the
+source views; when most views of a scene fail it, one warning names the scene and its cam.txt
+depth range (a range that misses the scene still gives confident depth). --no-range-check
+turns it off; it never changes the depth maps.
 """
 
 
@@ -84,6 +89,9 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
                    help="where to crop sizes not divisible by 2^levels (default center)")
     g.add_argument("--overwrite", action="store_true",
                    help="recompute finished views (and accept changed settings)")
+    g.add_argument("--no-range-check", action="store_true",
+                   help="skip the per-view test that warns when the cams' depth range misses "
+                        "the scene (a few warps per view; default: on)")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -106,7 +114,8 @@ def settings_from_args(args: argparse.Namespace) -> InferSettings:
     with flag_errors(INPUT_FLAGS):
         return InferSettings(num_views=args.views, size=size_from_args(args), crop=args.crop,
                              overwrite=args.overwrite, progress=not args.quiet,
-                             weights_name=args.weights)
+                             weights_name=args.weights,
+                             range_check=not args.no_range_check)
 
 
 def model_from_args(args):

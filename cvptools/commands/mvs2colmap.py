@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cvptools.commands._common import add_overwrite_and_quiet
+
 __all__ = ["register", "run", "FLAGS"]
 
 #: Library argument names of
@@ -54,9 +56,7 @@ def register(subparsers) -> None:
     p.add_argument("--pixel-convention", choices=sorted(PIXEL_CONVENTIONS), default="dense",
                    help="principal point as COLMAP's patch-match/fusion read it (dense, "
                         "default) or as its sparse model defines it (sparse: + 0.5 px)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing workspace in WORKSPACE")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_overwrite_and_quiet(p, "workspace in WORKSPACE")
     p.set_defaults(func=run)
 
 

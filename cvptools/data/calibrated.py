@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cvptools._atomic import atomic_path, atomic_write_text
-from cvptools.data.colmap import view_selection_scores
+from cvptools.data.colmap import prepare_scene_dirs, view_selection_scores
 from cvptools.data.io import (
     DEFAULT_NUM_DEPTH,
     read_image,
@@ -441,26 +441,12 @@ def write_calibrated_scene(
         raise ValueError(f"depth_ranges must be ({len(views)}, 2), got {ranges.shape}")
     targets = [resolve_size(v.height, v.width, size, max_size) for v in views]
     out_dir = Path(out_dir)
-    img_out, cam_out = out_dir / "images", out_dir / "cams"
-    for d in (img_out, cam_out):
-        if d.is_dir() and any(d.iterdir()) and not overwrite:
-            raise ValueError(f"{d}: exists and is not empty; pass overwrite=True to replace "
-                             "the scene")
     names = []
     for i, (v, (h, w)) in enumerate(zip(views, targets)):
         ext = v.image_path.suffix.lower()
         keep = (h, w) == (v.height, v.width) and ext in IMAGE_EXTENSIONS
         names.append(f"{i:08d}{ext if keep else '.png'}")
-    img_out.mkdir(parents=True, exist_ok=True)
-    cam_out.mkdir(parents=True, exist_ok=True)
-    if overwrite:  # stale views of an earlier conversion would confuse the scene reader
-        keep_img, keep_cam = set(names), {f"{i:08d}_cam.txt" for i in range(len(views))}
-        for p in img_out.iterdir():
-            if re.fullmatch(r"\d{8}\.[A-Za-z]+", p.name) and p.name not in keep_img:
-                p.unlink()
-        for p in cam_out.iterdir():
-            if re.fullmatch(r"\d{8}_cam\.txt", p.name) and p.name not in keep_cam:
-                p.unlink()
+    img_out, cam_out = prepare_scene_dirs(out_dir, names, overwrite)
     for i, (v, (h, w)) in enumerate(zip(views, targets)):
         K = v.intrinsics
         if (h, w) != (v.height, v.width):

@@ -19,6 +19,7 @@ import re
 import shutil
 import struct
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,7 @@ __all__ = [
     "qvec_to_rotmat",
     "rotmat_to_qvec",
     "view_selection_scores",
+    "prepare_scene_dirs",
     "colmap_to_mvsnet",
 ]
 
@@ -571,20 +573,29 @@ def read_colmap_model(path: str | os.PathLike) -> ColmapModel:
 
     Raises:
         FileNotFoundError: when the folder or a model file is missing.
-        ValueError: naming the file (and line, for text) on malformed content.
+        ValueError: naming the file (and line, for text) on malformed content, or an image
+            whose camera the model does not hold.
     """
     folder, ext = _model_dir(Path(path))
     if ext == "bin":
-        return ColmapModel(
+        model = ColmapModel(
             _read_cameras_bin(folder / "cameras.bin"),
             _read_images_bin(folder / "images.bin"),
             _read_points3D_bin(folder / "points3D.bin"),
         )
-    return ColmapModel(
-        _read_cameras_txt(folder / "cameras.txt"),
-        _read_images_txt(folder / "images.txt"),
-        _read_points3D_txt(folder / "points3D.txt"),
-    )
+    else:
+        model = ColmapModel(
+            _read_cameras_txt(folder / "cameras.txt"),
+            _read_images_txt(folder / "images.txt"),
+            _read_points3D_txt(folder / "points3D.txt"),
+        )
+    for im in model.images.values():
+        if im.camera_id not in model.cameras:
+            raise ValueError(
+                f"{folder / ('images.' + ext)}: image {im.id} ({im.name}) uses camera "
+                f"{im.camera_id}, which {folder / ('cameras.' + ext)} does not hold"
+            )
+    return model
 
 
 def write_colmap_model(
@@ -709,6 +720,46 @@ def _link_or_copy(src: Path, dst: Path, link: str) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def prepare_scene_dirs(out_dir: str | os.PathLike, image_names: Sequence[str],
+                       overwrite: bool) -> tuple[Path, Path]:
+    """Create the ``images/`` and ``cams/`` folders of an MVSNet-layout scene about to be
+    written, refusing to mix it with an earlier one.
+
+    Args:
+        out_dir: the scene folder.
+        image_names: the file names of the scene's images in ``images/``, view ``i`` at
+            index ``i`` (``{i:08d}.ext``); the cameras are ``{i:08d}_cam.txt``.
+        overwrite: allow folders that are not empty; the view files of an earlier scene
+            that this one does not replace (``{id:08d}.ext``, ``{id:08d}_cam.txt``) are
+            removed, since the scene reader would take them for views.
+
+    Returns:
+        ``(images folder, cams folder)``.
+
+    Raises:
+        ValueError: ``images/`` or ``cams/`` is not empty and ``overwrite`` is False.
+    """
+    img_out, cam_out = Path(out_dir) / "images", Path(out_dir) / "cams"
+    for d in (img_out, cam_out):
+        if d.is_dir() and any(d.iterdir()) and not overwrite:
+            raise ValueError(
+                f"{d}: exists and is not empty; pass overwrite=True to replace "
+                "the scene"
+            )
+    img_out.mkdir(parents=True, exist_ok=True)
+    cam_out.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        keep_img = set(image_names)
+        keep_cam = {f"{v:08d}_cam.txt" for v in range(len(image_names))}
+        for p in img_out.iterdir():
+            if re.fullmatch(r"\d{8}\.[A-Za-z]+", p.name) and p.name not in keep_img:
+                p.unlink()
+        for p in cam_out.iterdir():
+            if re.fullmatch(r"\d{8}_cam\.txt", p.name) and p.name not in keep_cam:
+                p.unlink()
+    return img_out, cam_out
 
 
 def colmap_to_mvsnet(
@@ -869,27 +920,11 @@ def colmap_to_mvsnet(
         )
 
     # Output folder.
-    img_out, cam_out = out_dir / "images", out_dir / "cams"
-    for d in (img_out, cam_out):
-        if d.is_dir() and any(d.iterdir()) and not overwrite:
-            raise ValueError(
-                f"{d}: exists and is not empty; pass overwrite=True to replace "
-                "the scene"
-            )
-    img_out.mkdir(parents=True, exist_ok=True)
-    cam_out.mkdir(parents=True, exist_ok=True)
     names = []
     for v, src in enumerate(sources):
         ext = src.suffix.lower()
         names.append(f"{v:08d}{ext if ext in IMAGE_EXTENSIONS else '.png'}")
-    keep_img, keep_cam = set(names), {f"{v:08d}_cam.txt" for v in range(len(order))}
-    if overwrite:  # stale views of an earlier conversion would confuse the scene reader
-        for p in img_out.iterdir():
-            if re.fullmatch(r"\d{8}\.[A-Za-z]+", p.name) and p.name not in keep_img:
-                p.unlink()
-        for p in cam_out.iterdir():
-            if re.fullmatch(r"\d{8}_cam\.txt", p.name) and p.name not in keep_cam:
-                p.unlink()
+    img_out, cam_out = prepare_scene_dirs(out_dir, names, overwrite)
 
     # The cameras first: write_cam_txt checks each before writing it, and the checks above
     # make those pass, so no image is copied for a scene whose cameras cannot be written.

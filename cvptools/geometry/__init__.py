@@ -42,6 +42,7 @@ from cvptools.geometry.warping import (
     reference_rays,
     relative_projection,
     sample_along_rays,
+    warp_at_depth_map,
     warp_to_reference,
 )
 
@@ -74,5 +75,6 @@ __all__ = [
     "relative_projection",
     "residual_search_range",
     "scale_intrinsics",
+    "warp_at_depth_map",
     "warp_to_reference",
 ]

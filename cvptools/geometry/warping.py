@@ -37,6 +37,7 @@ __all__ = [
     "reference_rays",
     "relative_projection",
     "sample_along_rays",
+    "warp_at_depth_map",
     "warp_to_reference",
 ]
 
@@ -371,3 +372,56 @@ def warp_to_reference(
     d = check_hypotheses(depth_hypotheses, B, H, W)
     rays, offset = reference_rays(ref, src, d.dtype, normalized=True)
     return sample_along_rays(src_features, rays, offset, d, align_corners=align_corners)
+
+
+def warp_at_depth_map(
+    src_features: torch.Tensor,
+    ref: CameraLike,
+    src: CameraLike,
+    depth: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    fill: float | torch.Tensor = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp source features onto the reference pixel grid at one depth per reference pixel.
+
+    :func:`warp_to_reference` at a depth map (``M = 1``) that may have pixels without a
+    depth: where ``mask`` is False the depth is replaced by ``fill`` before warping, so the
+    warp is defined, and its gradient finite, whatever those pixels hold (0, NaN, a depth
+    left out on purpose). Differentiable w.r.t. ``src_features``, ``depth`` inside ``mask``,
+    a tensor ``fill`` and the camera tensors.
+
+    Args:
+        src_features: ``(B, C, H_s, W_s)`` matching ``src``'s image size.
+        ref: reference cameras ``(B,)`` with image size ``(H, W)`` (the output grid).
+        src: source cameras ``(B,)`` with image size ``(H_s, W_s)``.
+        depth: ``(B, H, W)`` reference depths (scene unit; > 0 wherever ``mask`` is set). Its
+            dtype is the dtype of the projection.
+        mask: optional ``(B, H, W)`` bool, the pixels whose own depth is warped (default:
+            all).
+        fill: the depth warped at the other pixels (> 0, scene unit): a float or a tensor
+            broadcasting to ``(B, H, W)``, e.g. a scene's mean depth.
+
+    Returns:
+        ``warped`` ``(B, C, H, W)`` and ``valid`` ``(B, H, W)`` bool: the sample's point is in
+        front of the source camera and projects inside ``[0, W_s-1] x [0, H_s-1]``
+        (invalid samples are exactly 0). Outside ``mask`` both describe the ``fill`` depth;
+        ``valid & mask`` keeps the pixels' own depths only.
+
+    Raises:
+        ValueError: ``depth`` not ``(B, H, W)``, a ``mask`` of another shape or not bool, a
+            depth used that is not positive, or the errors of :func:`warp_to_reference`.
+
+    Example:
+        >>> warped, valid = warp_at_depth_map(img_src, cams.view(0), cams.view(1), depth,
+        ...                                   mask=depth > 0)
+    """
+    check_shape(depth, "depth", ("B", "H", "W"))
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+            raise ValueError(f"mask must be a bool tensor, got {getattr(mask, 'dtype', mask)!r}")
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask must have depth's shape {tuple(depth.shape)}, got "
+                             f"{tuple(mask.shape)}")
+        depth = torch.where(mask, depth, fill)
+    volume, valid = warp_to_reference(src_features, ref, src, depth.unsqueeze(1))
+    return volume[:, :, 0], valid[:, 0]

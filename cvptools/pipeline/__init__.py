@@ -3,6 +3,7 @@
 Modules:
     infer: per-view depth and confidence maps of scenes (resumable, torchrun-aware).
     fuse: geometric-consistency fusion of depth maps into a coloured PLY.
+    plausibility: does a depth map's range bracket the scene (photometric sharpness test).
     evaluate: depth-map metrics and the DTU point-cloud protocol.
     reconstruct: infer + fuse + evaluate in one call.
     demo: the embedded default (a held-out synthetic scene, bundled weights).

@@ -31,7 +31,7 @@ import torch
 
 from cvptools._validation import check_shape, check_tensor
 from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import warp_to_reference
+from cvptools.geometry.warping import warp_at_depth_map
 from cvptools.pipeline.fuse import DepthMapSet, consistency_check
 
 __all__ = [
@@ -51,6 +51,11 @@ REDUCTIONS = ("mean", "min")
 
 def _valid_depth(depth: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(depth) & (depth > 0)
+
+
+def _check_count(value: object, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
 def _check_unbatched_camera(cam: object, name: str, size: tuple[int, int]) -> Camera:
@@ -98,8 +103,7 @@ def consistent_view_count(
     _check_unbatched_camera(ref, "ref", tuple(depth.shape))
     if not (reproj_px > 0 and rel_depth > 0):
         raise ValueError(f"reproj_px and rel_depth must be > 0, got {reproj_px}, {rel_depth}")
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
+    _check_count(chunk, "chunk")
     for k, (cam, d) in enumerate(sources):
         check_tensor(d, f"sources[{k}] depth")
         check_shape(d, f"sources[{k}] depth", ("H", "W"))
@@ -137,8 +141,7 @@ def consistency_mask(
     Returns:
         The mask, on ``depth``'s device.
     """
-    if isinstance(min_views, bool) or not isinstance(min_views, int) or min_views < 1:
-        raise ValueError(f"min_views must be an int >= 1, got {min_views!r}")
+    _check_count(min_views, "min_views")
     return consistent_view_count(ref, depth, sources, reproj_px, rel_depth) >= min_views
 
 
@@ -186,17 +189,16 @@ def photometric_error(
         raise ValueError(f"src_images ({len(src_images)}) and src_cameras "
                          f"({len(src_cameras)}) must be as many, at least one")
     ok_depth = _valid_depth(depth)
-    # Any positive depth where the estimate is invalid: those pixels are masked out.
-    safe = torch.where(ok_depth, depth, torch.ones_like(depth))[:, None]
     errors, valids = [], []
     for k, (img, cam) in enumerate(zip(src_images, src_cameras)):
         check_tensor(img, f"src_images[{k}]")
         check_shape(img, f"src_images[{k}]", (ref_image.shape[0], ref_image.shape[1],
                                               cam.height, cam.width))
-        warped, valid = warp_to_reference(img, ref, cam, safe.to(cam.dtype))
-        diff = (warped[:, :, 0].to(ref_image.dtype) - ref_image).abs().mean(1)  # (B, H, W)
+        # Invalid estimates are warped at depth 1 and masked out.
+        warped, valid = warp_at_depth_map(img, ref, cam, depth.to(cam.dtype), ok_depth)
+        diff = (warped.to(ref_image.dtype) - ref_image).abs().mean(1)  # (B, H, W)
         errors.append(diff)
-        valids.append(valid[:, 0] & ok_depth)
+        valids.append(valid & ok_depth)
     err = torch.stack(errors)  # (N, B, H, W)
     val = torch.stack(valids)
     n = val.sum(0)
@@ -257,8 +259,7 @@ def view_consistency(
     Returns:
         A :class:`ViewConsistency` (CPU float64 geometry).
     """
-    if isinstance(num_src, bool) or not isinstance(num_src, int) or num_src < 1:
-        raise ValueError(f"num_src must be an int >= 1, got {num_src!r}")
+    _check_count(num_src, "num_src")
     if view not in maps.pairs:
         raise ValueError(f"view {view} is not a view of {maps.root}")
     depth, cam = maps.depth_and_camera(view)
@@ -361,8 +362,7 @@ def scene_consistency(
     ts = [float(t) for t in conf_thresholds]
     if not ts or not all(0 <= t <= 1 for t in ts):
         raise ValueError(f"conf_thresholds must be values in [0, 1], got {conf_thresholds!r}")
-    if isinstance(min_views, bool) or not isinstance(min_views, int) or min_views < 1:
-        raise ValueError(f"min_views must be an int >= 1, got {min_views!r}")
+    _check_count(min_views, "min_views")
     views = maps.view_ids if view_ids is None else [int(v) for v in view_ids]
     totals = [[0, 0, 0, 0.0, 0] for _ in ts]
     report = ConsistencyReport(maps.name, settings={

@@ -25,6 +25,7 @@ ascending id order (:attr:`FusionResult.per_view` gives the counts, hence the of
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -77,10 +78,10 @@ class FusionParams:
     def __post_init__(self) -> None:
         if not 0.0 <= self.conf <= 1.0:
             raise ValueError(f"conf must be in [0, 1], got {self.conf}")
-        if not self.reproj_px > 0:
-            raise ValueError(f"reproj_px must be > 0, got {self.reproj_px}")
-        if not self.rel_depth > 0:
-            raise ValueError(f"rel_depth must be > 0, got {self.rel_depth}")
+        if not 0 < self.reproj_px < math.inf:
+            raise ValueError(f"reproj_px must be > 0 and finite, got {self.reproj_px}")
+        if not 0 < self.rel_depth < math.inf:
+            raise ValueError(f"rel_depth must be > 0 and finite, got {self.rel_depth}")
         if int(self.min_views) != self.min_views or self.min_views < 0:
             raise ValueError(f"min_views must be an integer >= 0, got {self.min_views}")
         if int(self.num_src) != self.num_src or self.num_src < 0:

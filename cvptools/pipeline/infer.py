@@ -10,7 +10,8 @@ evaluation read it like any other scene)::
     images/{id:08d}.png            the reference image at inference resolution
     cams/{id:08d}_cam.txt          its camera, intrinsics rescaled and cropped like the image
     pair.txt                       the scene's pair.txt
-    infer.json                     settings (size, crop, levels, model) and timing
+    infer.json                     settings (size, crop, levels, model), timing and the
+                                   range check's per-view verdicts
 
 Every file is written atomically. A view is *finished* when both PFMs read back whole: a
 ``Pf`` header of the inference size and exactly its payload (:func:`view_finished` checks the
@@ -48,9 +49,21 @@ Settings: :class:`InferSettings` holds everything :func:`infer_scene` is told be
 scene, the output root and the network (views, size, crop, device, resumption, progress), so
 one value serves every scene of a dataset (:func:`infer_scenes`).
 
+Range check (``InferSettings.range_check``, on by default): after each view's network pass
+the depth is tested for sitting at a photometric minimum of its source views
+(:func:`cvptools.pipeline.plausibility.range_plausibility`: a few warps at fixed depths, no
+network pass), which a depth range that misses the scene fails while the network still
+reports a high confidence. The verdicts go to ``infer.json`` ``"range_check"`` (``"views"``:
+``{id: {ratio, textured_share, voting_pixels, verdict}}``, merged with the previous run's for
+views not computed again; ``"scene"``: :func:`~cvptools.pipeline.plausibility.scene_verdict`
+of them all), and when more than half of the views this run checked are implausible, one
+``RuntimeWarning`` names the scene folder, its ``cam.txt`` depth range and what to check. It
+changes no output file besides ``infer.json``.
+
 Multi-process inference: under ``torchrun`` (environment variables ``RANK``, ``WORLD_SIZE``,
 ``LOCAL_RANK``) rank ``r`` handles the views ``r::world_size`` of each scene; no process group
-is needed. Only rank 0 prints, shows progress and writes ``pair.txt`` and ``infer.json``.
+is needed. Only rank 0 prints, shows progress and writes ``pair.txt`` and ``infer.json``; its
+range check covers its own views.
 """
 
 from __future__ import annotations
@@ -58,6 +71,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,12 +89,20 @@ from cvptools.data.io import (
     write_pfm,
 )
 from cvptools.data.scene import MVSScene
-from cvptools.geometry.camera import crop_intrinsics, scale_intrinsics
+from cvptools.geometry.camera import Camera, crop_intrinsics, scale_intrinsics
 from cvptools.geometry.sampling import plan_pyramid
 from cvptools.models import PRECISIONS, CVPConfig, CVPMVSNet
 from cvptools.models.released import load_any_checkpoint
+from cvptools.pipeline.plausibility import (
+    RATIO_THRESHOLD,
+    VERDICTS,
+    RangePlausibility,
+    range_plausibility,
+    scene_verdict,
+)
 
 __all__ = [
+    "MIN_SIZE",
     "CROP_MODES",
     "TIMING_SOURCES",
     "InferSettings",
@@ -102,6 +124,10 @@ __all__ = [
     "view_finished",
     "output_folders",
 ]
+
+#: Smallest inference image side (px): below it a depth map holds too few pixels for the
+#: feature network's 3x3 windows and the fusion's neighbourhoods to mean anything.
+MIN_SIZE = 16
 
 #: Accepted values of the ``crop`` argument.
 CROP_MODES = ("center", "top-left")
@@ -376,8 +402,9 @@ def plan_input(
     if crop not in CROP_MODES:
         raise ValueError(f"crop must be one of {CROP_MODES}, got {crop!r}")
     th, tw = (int(height), int(width)) if size is None else (int(size[0]), int(size[1]))
-    if th < 1 or tw < 1:
-        raise ValueError(f"size must be positive (height, width), got {(th, tw)}")
+    if th < MIN_SIZE or tw < MIN_SIZE:
+        raise ValueError(f"size must be at least {MIN_SIZE} px a side (height, width), "
+                         f"got {(th, tw)}")
 
     def resolve(h: int, w: int) -> int:
         return plan_pyramid(h, w) if levels == "auto" else int(levels)
@@ -516,6 +543,8 @@ class InferSettings:
         progress: a tqdm bar over the views (rank 0 only).
         weights_name: what the weights are called in ``infer.json`` (part of the settings
             compared on resume); None = ``"bundled"``.
+        range_check: test every computed view's depth for a depth range that misses the
+            scene and warn once per scene (module docstring); it changes no depth map.
 
     Raises:
         ValueError: naming the field, for a value out of range or of the wrong type.
@@ -528,6 +557,7 @@ class InferSettings:
     overwrite: bool = False
     progress: bool = True
     weights_name: str | None = None
+    range_check: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.num_views, bool) or not isinstance(self.num_views, (int, np.integer)):
@@ -542,8 +572,9 @@ class InferSettings:
             except (TypeError, ValueError):
                 raise ValueError(f"size must be None or (height, width) in px, "
                                  f"got {self.size!r}") from None
-            if h < 1 or w < 1:
-                raise ValueError(f"size must be positive (height, width), got {(h, w)}")
+            if h < MIN_SIZE or w < MIN_SIZE:
+                raise ValueError(f"size must be at least {MIN_SIZE} px a side (height, width), "
+                                 f"got {(h, w)}")
             object.__setattr__(self, "size", (h, w))
         if self.crop not in CROP_MODES:
             raise ValueError(f"crop must be one of {CROP_MODES}, got {self.crop!r}")
@@ -553,7 +584,7 @@ class InferSettings:
             except (RuntimeError, TypeError):
                 raise ValueError(f"device must be None, a torch.device or a device name such "
                                  f"as 'cpu' or 'cuda:0', got {self.device!r}") from None
-        for name in ("overwrite", "progress"):
+        for name in ("overwrite", "progress", "range_check"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.weights_name is not None:
@@ -578,6 +609,10 @@ class InferenceResult:
             ``views``, ``seconds_per_view``, ``world_size``, ``device``): this run's, merged
             with or kept from the previous run's (module docstring); None when unknown.
         timing_source: where ``timing`` comes from, a key of :data:`TIMING_SOURCES`.
+        range_checks: the range check of each view this process computed
+            (:class:`~cvptools.pipeline.plausibility.RangePlausibility`; empty with
+            ``settings.range_check`` False).
+        range_check_seconds: wall time of those checks (s; not part of ``seconds``).
     """
 
     scene: str
@@ -588,6 +623,8 @@ class InferenceResult:
     seconds: float = 0.0
     timing: dict | None = None
     timing_source: str = "unknown"
+    range_checks: dict[int, RangePlausibility] = field(default_factory=dict)
+    range_check_seconds: float = 0.0
 
     @property
     def seconds_per_view(self) -> float:
@@ -633,6 +670,57 @@ def _settings(plan: InputPlan, model: CVPMVSNet, num_views: int, weights: str | 
         "model": model.config.to_dict(),
         "weights": str(Path(weights).resolve()) if weights else "bundled",
     }
+
+
+def _previous_range_check(meta: dict | None) -> dict[str, dict]:
+    """The per-view verdicts of a previous ``infer.json`` (``{view id: row}``), {} without."""
+    block = meta.get("range_check") if isinstance(meta, dict) else None
+    views = block.get("views") if isinstance(block, dict) else None
+    if not isinstance(views, dict):
+        return {}
+    rows = {}
+    for k, v in views.items():
+        if str(k).lstrip("-").isdigit() and isinstance(v, dict) and v.get("verdict") in VERDICTS:
+            rows[str(int(k))] = v
+    return rows
+
+
+def _range_check_block(views: dict[str, dict]) -> dict:
+    """The ``"range_check"`` block of ``infer.json`` for per-view rows ``views``."""
+    ordered = dict(sorted(views.items(), key=lambda kv: int(kv[0])))
+    return {"scene": scene_verdict([r["verdict"] for r in ordered.values()]), "views": ordered}
+
+
+def _check_view_range(sample: dict, depth: torch.Tensor, device: torch.device
+                      ) -> RangePlausibility:
+    """The range check of one computed view from its network sample and estimated depth."""
+    images = sample["images"].to(device)  # (V, 3, H, W)
+    K, E = sample["intrinsics"].to(device), sample["extrinsics"].to(device)
+    h, w = images.shape[-2:]
+    cams = [Camera(K[i:i + 1].float(), E[i:i + 1].float(), h, w) for i in range(len(K))]
+    imgs = [images[i:i + 1].float() for i in range(len(K))]
+    return range_plausibility(imgs[0], cams[0], depth[None].float(), imgs[1:], cams[1:])
+
+
+def _warn_range(scene: MVSScene, checks: dict[int, RangePlausibility]) -> None:
+    """One ``RuntimeWarning`` when most views checked in this run are implausible."""
+    if scene_verdict([c.verdict for c in checks.values()]) != "implausible":
+        return
+    bad = [v for v, c in checks.items() if c.verdict == "implausible"]
+    ranges = [scene.depth_range(v) for v in checks]
+    lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+    ratio = float(np.median([checks[v].ratio for v in bad]))
+    warnings.warn(
+        f"{scene.root}: the depth range may not bracket the scene: in {len(bad)} of "
+        f"{len(checks)} checked views the estimated depth does not sit at a photometric "
+        f"minimum of the source views (median ratio {ratio:.2f}, plausible below "
+        f"{RATIO_THRESHOLD:g}); the cams give depths {lo:g} to {hi:g}. Check the depth line of "
+        "cams/*_cam.txt (depth_min interval num_depth depth_max, scene unit) against the "
+        "scene's distance from the cameras, or re-import the scene with a wider range "
+        "(colmap2mvs --relax; convert --depth-range, --depth-ratio or --margin)",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def _check_call(model: object, settings: object, rank: int, world_size: int) -> None:
@@ -712,6 +800,7 @@ def infer_scene(
                 )
     # Settings equal (checked above) or no overwrite: the previous timing may be reused.
     previous_timing = _previous_timing(old)
+    range_rows = {} if overwrite else _previous_range_check(old)
     ids = scene.view_ids if view_ids is None else [scene.view(v).id for v in view_ids]
     mine = ids[rank::world_size]
     remove_stale_temps(output_folders(out_dir))
@@ -721,6 +810,8 @@ def infer_scene(
         meta = {**recorded, "source": str(scene.root.resolve())}
         if previous_timing:  # kept while this run works, so an interruption loses nothing
             meta["timing"] = previous_timing
+        if range_rows:
+            meta["range_check"] = _range_check_block(range_rows)
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
     result = InferenceResult(scene.name, out_dir, plan)
     bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0))
@@ -746,6 +837,15 @@ def infer_scene(
         depth = out.depth[0].float().cpu().numpy()
         conf = out.confidence[0].float().cpu().numpy()
         result.seconds += time.perf_counter() - t0
+        if settings.range_check:
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                check = _check_view_range(sample, out.depth[0], device)
+            result.range_check_seconds += time.perf_counter() - t0
+            result.range_checks[vid] = check
+            range_rows[str(vid)] = check.to_dict()
+        else:  # a verdict of an earlier depth map would no longer describe this one
+            range_rows.pop(str(vid), None)
         _write_view_inputs(scene, vid, plan, sample, paths)
         dmin, dmax = scene.depth_range(vid)
         write_pfm(paths["depth"], depth)
@@ -759,7 +859,11 @@ def infer_scene(
         previous_timing, result.seconds, len(result.computed), world_size, str(device))
     if rank == 0 and result.computed:  # otherwise the file written above is already final
         meta = {**recorded, "source": str(scene.root.resolve()), "timing": result.timing}
+        if range_rows:
+            meta["range_check"] = _range_check_block(range_rows)
         atomic_write_text(meta_path, json.dumps(meta, indent=2) + "\n")
+    if rank == 0 and result.range_checks:
+        _warn_range(scene, result.range_checks)
     return result
 
 

@@ -55,11 +55,12 @@ from cvptools.models.cvp import BUNDLED_WEIGHTS, CVPMVSNet
 from cvptools.training.checkpoint import (
     capture_rng,
     load_checkpoint,
-    restore_rng,
     save_checkpoint,
     write_failure,
 )
+from cvptools.training.config import config_from_dict, config_to_dict
 from cvptools.training.datasets import GlobalBatchSampler, derive_seed
+from cvptools.training.loop import restore_training_state
 from cvptools.training.metrics import MetricsLogger
 from cvptools.training.selfsup import OCCLUSION_MODES, SelfSupWeights, selfsup_loss
 from cvptools.training.signals import GracefulStop
@@ -108,7 +109,8 @@ class AdaptConfig:
         levels / coarse_planes / residual_hypotheses: the network's pyramid during
             adaptation (the written weights keep the source's config).
         seed: seed of the item order.
-        photometric / smoothness / pseudo: loss weights (:class:`SelfSupWeights`).
+        photometric / smoothness / pseudo: loss weights (:class:`SelfSupWeights`; these
+            and the next five settings default to its defaults).
         occlusion: ``"min"`` or ``"mean"`` (:data:`~cvptools.training.selfsup.OCCLUSION_MODES`).
         ssim_alpha: SSIM share of the photometric error.
         gradient_weight: image-gradient L1 weight of the photometric error.
@@ -136,14 +138,15 @@ class AdaptConfig:
     coarse_planes: int = 48
     residual_hypotheses: int = 8
     seed: int = 0
-    photometric: float = 1.0
-    smoothness: float = 0.01
-    pseudo: float = 0.05
-    occlusion: str = "min"
-    ssim_alpha: float = 0.85
-    gradient_weight: float = 0.5
-    smoothness_order: int = 2
-    edge_gamma: float = 10.0
+    # The loss settings default to SelfSupWeights' own.
+    photometric: float = SelfSupWeights.photometric
+    smoothness: float = SelfSupWeights.smoothness
+    pseudo: float = SelfSupWeights.pseudo
+    occlusion: str = SelfSupWeights.occlusion
+    ssim_alpha: float = SelfSupWeights.alpha
+    gradient_weight: float = SelfSupWeights.gradient_weight
+    smoothness_order: int = SelfSupWeights.smoothness_order
+    edge_gamma: float = SelfSupWeights.edge_gamma
     reproj_px: float = 1.0
     rel_depth: float = 0.01
     min_views: int = 2
@@ -209,21 +212,14 @@ class AdaptConfig:
             edge_gamma=self.edge_gamma)
 
     def to_dict(self) -> dict:
-        """Plain JSON-serialisable dict."""
-        d = dataclasses.asdict(self)
-        d["scenes"] = list(self.scenes)
-        return d
+        """Plain JSON-serialisable dict (:func:`~cvptools.training.config.config_to_dict`)."""
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "config") -> AdaptConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming ``where``."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{where}: an adaptation config must be a JSON object")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"{where}: unknown adaptation config keys {unknown}")
-        return cls(**d)
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming ``where``
+        (:func:`~cvptools.training.config.config_from_dict`)."""
+        return config_from_dict(cls, d, where, "adaptation config")
 
     def replace(self, **changes) -> AdaptConfig:
         """A copy with some fields changed (validated)."""
@@ -473,14 +469,7 @@ class Adapter(GracefulStop):
                       "range_end_share": math.nan, "first_range_end_share": math.nan}
         if self.payload is not None:
             p = self.payload
-            try:
-                self.net.load_state_dict(p["state_dict"])
-                self.opt.load_state_dict(p["optimizer"])
-                self.sched.load_state_dict(p["scheduler"])
-            except (RuntimeError, KeyError, ValueError) as exc:
-                raise ValueError(f"{self.resume_path}: checkpoint does not fit the run: "
-                                 f"{exc}") from None
-            restore_rng(p["rng"])
+            restore_training_state(p, self.resume_path, self.net, self.opt, self.sched)
             self.global_step = int(p["global_step"])
             self.extra.update(p.get("extra") or {})
             self.payload = None

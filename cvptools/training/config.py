@@ -13,11 +13,14 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 from cvptools._atomic import atomic_write_text
 
 __all__ = [
     "TrainConfig",
+    "config_from_dict",
+    "config_to_dict",
     "DATASETS",
     "TRAIN_PRECISIONS",
     "VAL_NORM_STATS",
@@ -39,6 +42,54 @@ TRAIN_PRECISIONS = ("fp32", "bf16", "amp", "fp64")
 VAL_NORM_STATS = ("running", "volume")
 #: ``auto`` = CUDA when available, else CPU.
 DEVICES = ("auto", "cpu", "cuda")
+
+_Config = TypeVar("_Config")
+
+
+def config_to_dict(config: object) -> dict:
+    """A config dataclass as a plain JSON-serialisable dict (tuples become lists).
+
+    Args:
+        config: a dataclass instance whose fields hold JSON values or tuples of them
+            (:class:`TrainConfig`, :class:`~cvptools.training.adapt.AdaptConfig`).
+
+    Returns:
+        ``{field name: value}``, every tuple field as a list.
+    """
+    d = dataclasses.asdict(config)
+    for k, v in d.items():
+        if isinstance(v, tuple):
+            d[k] = list(v)
+    return d
+
+
+def config_from_dict(cls: type[_Config], d: object, where: str, what: str) -> _Config:
+    """The inverse of :func:`config_to_dict`: ``cls(**d)``, refusing what is not a config.
+
+    Fields missing from ``d`` keep their defaults; ``cls`` validates the values.
+
+    Args:
+        cls: the config dataclass (:class:`TrainConfig`, ...).
+        d: the decoded JSON value.
+        where: what the messages start with (a file name, ``"resume"``, ...).
+        what: the config's name in the messages, e.g. ``"training config"``.
+
+    Returns:
+        The config.
+
+    Raises:
+        ValueError: ``d`` is not a dict (``"{where}: a {what} must be a JSON object"``) or
+            has keys that are not fields of ``cls`` (``"{where}: unknown {what} keys
+            [...]"``), or ``cls`` refuses a value.
+    """
+    if not isinstance(d, dict):
+        article = "an" if what[:1] in "aeiou" else "a"
+        raise ValueError(f"{where}: {article} {what} must be a JSON object")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{where}: unknown {what} keys {unknown}")
+    return cls(**d)
 
 
 @dataclass
@@ -194,23 +245,14 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict:
-        """Plain JSON-serialisable dict."""
-        d = dataclasses.asdict(self)
-        for k, v in d.items():
-            if isinstance(v, tuple):
-                d[k] = list(v)
-        return d
+        """Plain JSON-serialisable dict (:func:`config_to_dict`)."""
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "config") -> TrainConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming ``where``."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{where}: a training config must be a JSON object")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"{where}: unknown training config keys {unknown}")
-        return cls(**d)
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming ``where``
+        (:func:`config_from_dict`)."""
+        return config_from_dict(cls, d, where, "training config")
 
     def save(self, path: str | Path) -> None:
         """Write the config as indented JSON, atomically."""

@@ -73,7 +73,8 @@ from cvptools.training.metrics import DepthMetricSums, MetricsLogger, threshold_
 from cvptools.training.signals import GracefulStop
 
 __all__ = ["Trainer", "TrainResult", "TrainNet", "RESUME_MUTABLE", "train", "build_model",
-           "resolve_resume", "TrainingDiverged", "MAX_SKIPPED_STEPS"]
+           "resolve_resume", "restore_training_state", "TrainingDiverged",
+           "MAX_SKIPPED_STEPS"]
 
 #: Config fields a resumed run may change (they do not alter the computation).
 RESUME_MUTABLE = ("epochs", "num_workers", "checkpoint_every", "log_every", "device",
@@ -151,6 +152,42 @@ def resolve_resume(out_dir: Path, resume: str | None) -> Path | None:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint to resume from")
     return path
+
+
+def restore_training_state(
+    payload: dict,
+    path: str | Path,
+    net: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    scaler: torch.amp.GradScaler | None = None,
+) -> None:
+    """Put a run back into the state of its checkpoint: weights, optimiser, schedule, the
+    gradient scaler (when the run has one and the checkpoint holds its state) and the RNGs
+    (:func:`~cvptools.training.checkpoint.restore_rng`).
+
+    Args:
+        payload: the checkpoint (:func:`~cvptools.training.checkpoint.load_checkpoint`) with
+            ``state_dict``, ``optimizer``, ``scheduler``, ``rng`` and optionally ``scaler``.
+        path: its file, for the message.
+        net: the network to load ``state_dict`` into.
+        optimizer: the optimiser.
+        scheduler: the learning-rate scheduler.
+        scaler: the ``amp`` gradient scaler, or None.
+
+    Raises:
+        ValueError: ``"{path}: checkpoint does not fit the run: ..."`` when a state is
+            missing or does not fit (another architecture, optimiser or schedule).
+    """
+    try:
+        net.load_state_dict(payload["state_dict"])
+        optimizer.load_state_dict(payload["optimizer"])
+        scheduler.load_state_dict(payload["scheduler"])
+        if scaler is not None and payload.get("scaler"):
+            scaler.load_state_dict(payload["scaler"])
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: checkpoint does not fit the run: {exc}") from None
+    restore_rng(payload["rng"])
 
 
 class Trainer(GracefulStop):
@@ -279,16 +316,8 @@ class Trainer(GracefulStop):
         self._resumed_before_step = False
         if self.payload is not None:
             p = self.payload
-            try:
-                self.net.load_state_dict(p["state_dict"])
-                self.opt.load_state_dict(p["optimizer"])
-                self.sched.load_state_dict(p["scheduler"])
-                if self.scaler is not None and p.get("scaler"):
-                    self.scaler.load_state_dict(p["scaler"])
-            except (RuntimeError, KeyError, ValueError) as exc:
-                raise ValueError(f"{self.resume_path}: checkpoint does not fit the run: "
-                                 f"{exc}") from None
-            restore_rng(p["rng"])
+            restore_training_state(p, self.resume_path, self.net, self.opt, self.sched,
+                                   self.scaler)
             self.epoch, self.step = int(p["epoch"]), int(p["step"])
             self.global_step = int(p["global_step"])
             # The run's optimiser stepped before the checkpoint, but the scheduler's order check

@@ -4,7 +4,7 @@ Three terms, each a function and an ``nn.Module`` holding its settings:
 
 - **photometric consistency** (:func:`photometric_loss`, :class:`PhotometricLoss`): each
   source image is warped onto the reference pixel grid at the predicted depth
-  (:func:`cvptools.geometry.warping.warp_to_reference` with ``M = 1``) and compared with the
+  (:func:`cvptools.geometry.warping.warp_at_depth_map`) and compared with the
   reference image by ``alpha (1 - SSIM) / 2 + (1 - alpha) L1 + g L1(gradients)``; occlusions
   are handled by the per-pixel minimum over the source views (``occlusion="min"``) or by the
   warp's visibility mask alone (``"mean"``);
@@ -30,7 +30,7 @@ from torch import nn
 
 from cvptools._validation import check_batch, check_shape
 from cvptools.geometry.camera import Camera
-from cvptools.geometry.warping import warp_to_reference
+from cvptools.geometry.warping import warp_at_depth_map
 from cvptools.layers.pyramid import image_pyramid
 
 __all__ = [
@@ -173,20 +173,24 @@ def photometric_error(
 
 
 def warp_sources(
-    depth: torch.Tensor, src_images: torch.Tensor, ref: Camera, srcs: Camera
+    depth: torch.Tensor, src_images: torch.Tensor, ref: Camera, srcs: Camera,
+    mask: torch.Tensor | None = None, fill: float | torch.Tensor = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Every source image warped onto the reference grid at a per-pixel depth map.
 
     Args:
-        depth: ``(B, H, W)`` reference depth (> 0, scene unit).
+        depth: ``(B, H, W)`` reference depth (> 0 wherever ``mask`` is set, scene unit).
         src_images: ``(B, S, C, H_s, W_s)``.
         ref: reference cameras, batch shape ``(B,)``, image size ``(H, W)``.
         srcs: source cameras, batch shape ``(B, S)``, image size ``(H_s, W_s)``.
+        mask: optional ``(B, H, W)`` bool, the pixels whose own depth is warped (default all).
+        fill: the depth (> 0) warped at the other pixels, a float or a tensor broadcasting to
+            ``(B, H, W)``.
 
     Returns:
         ``warped`` ``(B, S, C, H, W)`` and ``valid`` ``(B, S, H, W)`` bool (the point lies in
-        front of the source camera and projects inside its image; see
-        :func:`~cvptools.geometry.warping.warp_to_reference`).
+        front of the source camera and projects inside its image; outside ``mask``, the
+        ``fill`` depth's point; see :func:`~cvptools.geometry.warping.warp_at_depth_map`).
     """
     check_shape(depth, "depth", ("B", ref.height, ref.width))
     check_shape(src_images, "src_images", ("B", "S", "C", srcs.height, srcs.width))
@@ -197,9 +201,9 @@ def warp_sources(
                          f"{tuple(srcs.batch_shape)}")
     warped, valid = [], []
     for s in range(S):
-        vol, ok = warp_to_reference(src_images[:, s], ref, srcs.view(s), depth.unsqueeze(1))
-        warped.append(vol[:, :, 0])
-        valid.append(ok[:, 0])
+        vol, ok = warp_at_depth_map(src_images[:, s], ref, srcs.view(s), depth, mask, fill)
+        warped.append(vol)
+        valid.append(ok)
     return torch.stack(warped, 1), torch.stack(valid, 1)
 
 
@@ -258,13 +262,14 @@ def photometric_error_map(
         raise ValueError(f"occlusion must be one of {OCCLUSION_MODES}, got {occlusion!r}")
     if mask is None:
         mask = torch.ones(B, H, W, dtype=torch.bool, device=depth.device)
+        warp_mask, fill = None, 1.0
     else:
         if tuple(mask.shape) != (B, H, W):
             raise ValueError(f"mask must have shape {(B, H, W)}, got {tuple(mask.shape)}")
         mask = mask.bool()
-        fill = _masked_mean(depth.detach(), mask).clamp_min(1e-3)
-        depth = torch.where(mask, depth, fill)
-    warped, valid = warp_sources(depth, images[:, 1:], cameras.view(0), cameras[:, 1:])
+        warp_mask, fill = mask, _masked_mean(depth.detach(), mask).clamp_min(1e-3)
+    warped, valid = warp_sources(depth, images[:, 1:], cameras.view(0), cameras[:, 1:],
+                                 warp_mask, fill)
     S = V - 1
     ref = images[:, :1].expand(-1, S, -1, -1, -1).reshape(B * S, 3, H, W)
     err = photometric_error(ref, warped.reshape(B * S, 3, H, W), alpha, gradient_weight,

@@ -210,3 +210,16 @@ def test_export_onnx_into_an_existing_folder(tmp_path, capsys):
     one_line(capsys, ["export", "--onnx", tmp_path / "dir.onnx", "--size", "160x128",
                       "--views", "3"], str(tmp_path / "dir.onnx"))
     assert list((tmp_path / "dir.onnx").iterdir()) == []
+
+
+def test_atomic_write_under_a_file_names_the_file_in_the_way(tmp_path):
+    import cvptools._atomic as atomic
+
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    with pytest.raises(NotADirectoryError, match=r"afile: is a file, not a folder"):
+        atomic.atomic_write_text(blocker / "sub" / "m.json", "{}")
+    assert blocker.read_text() == "x"
+    made = atomic.make_folder(tmp_path / "a" / "b")
+    assert made.is_dir()
+

@@ -214,6 +214,18 @@ def test_round_trip(tmp_path, binary):
     models_equal(read_colmap_model(tmp_path / "sparse"), model)
 
 
+@pytest.mark.parametrize("binary", [True, False])
+def test_image_of_a_camera_the_model_lacks_is_refused_naming_both_files(tmp_path, binary):
+    model, *_ = make_model()
+    first = min(model.images)
+    model.images[first].camera_id = max(model.cameras) + 7
+    write_colmap_model(tmp_path, model, binary=binary)
+    ext = "bin" if binary else "txt"
+    with pytest.raises(ValueError, match=rf"images\.{ext}: image {first} .* uses camera "
+                                         rf"{max(model.cameras) + 7}, which .*cameras\.{ext}"):
+        read_colmap_model(tmp_path)
+
+
 def test_missing_model(tmp_path):
     with pytest.raises(FileNotFoundError, match="no COLMAP model"):
         read_colmap_model(tmp_path)

@@ -122,22 +122,6 @@ def _check_pfm(path: Path) -> None:
 
 
 @FUZZ
-@given(data=st.binary(max_size=256))
-def test_pfm_random_bytes(work, data):
-    p = work / "random.pfm"
-    p.write_bytes(data)
-    _check_pfm(p)
-
-
-@FUZZ
-@given(st.data())
-def test_pfm_mutations(work, data):
-    p = work / "mutated.pfm"
-    p.write_bytes(data.draw(mutated(_valid_pfm(work))))
-    _check_pfm(p)
-
-
-@FUZZ
 @given(
     width=st.integers(-5, 10**12), height=st.integers(-5, 10**12),
     magic=st.sampled_from([b"Pf", b"PF"]), payload=st.integers(0, 64),
@@ -182,22 +166,6 @@ def _check_cam(path: Path) -> None:
 
 
 @FUZZ
-@given(data=st.binary(max_size=400))
-def test_cam_random_bytes(work, data):
-    p = work / "random_cam.txt"
-    p.write_bytes(data)
-    _check_cam(p)
-
-
-@FUZZ
-@given(st.data())
-def test_cam_mutations(work, data):
-    p = work / "mutated_cam.txt"
-    p.write_bytes(data.draw(mutated(_valid_cam(work))))
-    _check_cam(p)
-
-
-@FUZZ
 @given(
     row=st.integers(0, 6), col=st.integers(0, 3),
     value=st.one_of(st.floats(allow_nan=True, allow_infinity=True),
@@ -233,20 +201,34 @@ def _check_pair(path: Path) -> None:
                 assert math.isfinite(score) and score >= 0
 
 
-@FUZZ
-@given(data=st.binary(max_size=200))
-def test_pair_random_bytes(work, data):
-    p = work / "random_pair.txt"
-    p.write_bytes(data)
-    _check_pair(p)
+# ------------------------------------------------------------------- PFM, cam.txt, pair.txt
+#: Per text reader: file name suffix, the writer of a valid file (returns its bytes), the
+#: check of a read and the size of the random files.
+READERS = {
+    "pfm": (".pfm", _valid_pfm, _check_pfm, 256),
+    "cam": ("_cam.txt", _valid_cam, _check_cam, 400),
+    "pair": ("_pair.txt", _valid_pair, _check_pair, 200),
+}
 
 
+@pytest.mark.parametrize("kind", sorted(READERS))
 @FUZZ
 @given(st.data())
-def test_pair_mutations(work, data):
-    p = work / "mutated_pair.txt"
-    p.write_bytes(data.draw(mutated(_valid_pair(work))))
-    _check_pair(p)
+def test_random_bytes(work, kind, data):
+    suffix, _, check, max_size = READERS[kind]
+    p = work / f"random{suffix}"
+    p.write_bytes(data.draw(st.binary(max_size=max_size)))
+    check(p)
+
+
+@pytest.mark.parametrize("kind", sorted(READERS))
+@FUZZ
+@given(st.data())
+def test_mutations(work, kind, data):
+    suffix, valid, check, _ = READERS[kind]
+    p = work / f"mutated{suffix}"
+    p.write_bytes(data.draw(mutated(valid(work))))
+    check(p)
 
 
 # ---------------------------------------------------------------------------------- images

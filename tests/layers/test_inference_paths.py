@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from naive_reference import make_rig, randomise_batchnorm
+from naive_reference import make_rig
+from nets import randomise_batchnorm
 
 import cvptools.layers.cost_volume as cost_volume_module
 from cvptools.geometry.camera import Camera

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from naive_reference import randomise_batchnorm
+from nets import randomise_batchnorm
 
 from cvptools.layers import CostRegularization3D
 

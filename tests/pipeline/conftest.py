@@ -56,10 +56,11 @@ def gt_fusion_input():
     return _gt_fusion_input
 
 
-def _gt_fusion_input(scene: Path, out: Path, corrupt=None) -> Path:
+def _gt_fusion_input(scene: Path, out: Path, corrupt=None, confidence=None) -> Path:
     """A fusion input folder holding the scene's GT depths as estimates (confidence 1).
 
-    ``corrupt`` maps a view id to a function ``depth -> depth`` applied to that view.
+    ``corrupt`` maps a view id to a function ``depth -> depth`` applied to that view;
+    ``confidence`` is a function ``depth -> confidence map`` (default: ones).
     """
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("images", "cams"):
@@ -71,5 +72,6 @@ def _gt_fusion_input(scene: Path, out: Path, corrupt=None) -> Path:
         if corrupt and vid in corrupt:
             d = corrupt[vid](d)
         write_pfm(out / "depth_est" / p.name, d)
-        write_pfm(out / "confidence" / p.name, np.ones_like(d))
+        write_pfm(out / "confidence" / p.name,
+                  np.ones_like(d) if confidence is None else confidence(d))
     return out

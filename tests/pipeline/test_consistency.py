@@ -10,14 +10,12 @@ views, whose exact depth maps are the estimate.
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from cvptools.data.io import read_pfm, write_pfm
 from cvptools.geometry.camera import Camera
 from cvptools.pipeline.consistency import (
     consistency_mask,
@@ -166,26 +164,17 @@ def lit_scene(tmp_path_factory) -> Path:
     return root
 
 
-def as_estimate(scene: Path, out: Path, corrupt=None) -> Path:
-    """The scene's exact depths as an inference output (confidence: 0.3 left half, 0.9 right)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for sub in ("images", "cams"):
-        shutil.copytree(scene / sub, out / sub, dirs_exist_ok=True)
-    shutil.copy(scene / "pair.txt", out / "pair.txt")
-    for p in sorted((scene / "depths").glob("*.pfm")):
-        d = read_pfm(p)
-        if corrupt is not None and int(p.stem) in corrupt:
-            d = corrupt[int(p.stem)](d)
-        write_pfm(out / "depth_est" / p.name, d)
-        conf = np.full_like(d, 0.9)
-        conf[:, : d.shape[1] // 2] = 0.3
-        write_pfm(out / "confidence" / p.name, conf)
-    return out
+def halves(d: np.ndarray) -> np.ndarray:
+    """Confidence 0.3 on the left half of a depth map, 0.9 on the right."""
+    conf = np.full_like(d, 0.9)
+    conf[:, : d.shape[1] // 2] = 0.3
+    return conf
 
 
-def test_scene_consistency_of_exact_depths(lit_scene, tmp_path):
-    report = scene_consistency(as_estimate(lit_scene, tmp_path / "gt"), (0.0, 0.5),
-                               num_src=3, min_views=2)
+def test_scene_consistency_of_exact_depths(lit_scene, tmp_path, gt_fusion_input):
+    # the scene's exact depths as an inference output
+    report = scene_consistency(gt_fusion_input(lit_scene, tmp_path / "gt", confidence=halves),
+                               (0.0, 0.5), num_src=3, min_views=2)
     r0, r5 = report.rows
     assert r0["kept"] > 0.99 and r5["kept"] == pytest.approx(0.5, abs=0.01)
     # at 96x80 the pixels next to depth edges, on grazing surfaces and seen by < 2 sources
@@ -199,8 +188,9 @@ def test_scene_consistency_of_exact_depths(lit_scene, tmp_path):
     seen = (vc.count >= 2) & vc.error_valid
     assert float(vc.error[seen].mean()) < 0.012
 
-    bad = scene_consistency(as_estimate(lit_scene, tmp_path / "bad",
-                                        corrupt={1: lambda d: d * 1.04}), (0.0,), num_src=3)
+    bad = scene_consistency(gt_fusion_input(lit_scene, tmp_path / "bad",
+                                            corrupt={1: lambda d: d * 1.04}, confidence=halves),
+                            (0.0,), num_src=3)
     # view 1 is wrong by 4 %: it agrees with nobody, the others lose it as a source
     assert bad.per_view[1]["consistent"] < 0.02
     assert bad.per_view[1]["photometric"] > 1.5 * report.per_view[1]["photometric"]

@@ -169,6 +169,8 @@ def test_images_at_higher_resolution_than_depth_maps(scene8, tmp_path, gt_fusion
     (lambda: FusionParams(conf=1.5), "conf must be in [0, 1]"),
     (lambda: FusionParams(reproj_px=0), "reproj_px must be > 0"),
     (lambda: FusionParams(rel_depth=-1), "rel_depth must be > 0"),
+    (lambda: FusionParams(rel_depth=float("inf")), "rel_depth must be > 0 and finite"),
+    (lambda: FusionParams(reproj_px=float("inf")), "reproj_px must be > 0 and finite"),
     (lambda: FusionParams(min_views=-1), "min_views must be"),
     (lambda: FusionParams(num_src=1.5), "num_src must be"),
     (lambda: FusionParams(min_views=5, num_src=2), "min_views=5 exceeds num_src=2"),

@@ -37,8 +37,10 @@ def test_plan_input_centre_and_top_left_crops():
     # Auto levels as in the paper: 1600x1200 -> 5 levels, cropped to 1600x1184, centred.
     auto = plan_input(1200, 1600)
     assert auto.levels == 5 and auto.crop == (8, 0, 1184, 1600)
-    with pytest.raises(ValueError, match="too small"):
-        plan_input(12, 40, levels=4)
+    with pytest.raises(ValueError, match="too small for 5 pyramid levels"):
+        plan_input(24, 40, levels=5)
+    with pytest.raises(ValueError, match=r"^size must be at least 16 px a side .* \(12, 40\)"):
+        plan_input(12, 40, levels=1)
     with pytest.raises(ValueError, match="^crop must be one of"):
         plan_input(128, 160, crop="middle")
 
@@ -299,6 +301,8 @@ def test_load_model_upsampling_override():
     (dict(num_views=2.5), "num_views"),
     (dict(num_views=True), "num_views"),
     (dict(size=(0, 80)), "size"),
+    (dict(size=(2, 2)), "size must be at least 16 px"),
+    (dict(size=(80, 15)), "size must be at least 16 px"),
     (dict(size="80x64"), "size"),
     (dict(crop="middle"), "crop"),
     (dict(device="tpu:x"), "device"),
