@@ -62,6 +62,12 @@ SMALLER = (("--size 160x128", "--size 80x64"), ("--views 10", "--views 6"))
 PARSE_ONLY = {
     "cvptools reconstruct scenes/scene_20000 --out out --device cuda:0": "needs a GPU; the "
                                                                           "same on the CPU runs",
+    "cvptools infer my_scenes/ --out depth_out --weights adapted.pt": "needs weights adapted "
+        "to your scenes; tests/pipeline/test_infer.py runs infer --weights on saved weights",
+    "cvptools reconstruct MY_SCENE --out OUT": "a placeholder scene; the same command runs on "
+        "scenes/scene_20000 above",
+    "cvptools reconstruct scenes/temple --out out": "needs the Middlebury set imported by "
+        "convert; benchmarks/real_scenes.py reconstructs it",
     "demo": "a 640x480 reconstruction of minutes; tests/pipeline/test_demo.py runs it small",
     "train": "training takes hours; tests/training runs the loop on tiny data",
     "colmap2mvs": "needs a COLMAP model of your photos; tests/data/test_colmap.py converts "

@@ -717,7 +717,9 @@ def _warn_range(scene: MVSScene, checks: dict[int, RangePlausibility]) -> None:
         f"{RATIO_THRESHOLD:g}); the cams give depths {lo:g} to {hi:g}. Check the depth line of "
         "cams/*_cam.txt (depth_min interval num_depth depth_max, scene unit) against the "
         "scene's distance from the cameras, or re-import the scene with a wider range "
-        "(colmap2mvs --relax; convert --depth-range, --depth-ratio or --margin)",
+        "(colmap2mvs --relax; convert --depth-range, --depth-ratio or --margin). If the "
+        "range is right, the depth maps themselves are unreliable here (large textureless or "
+        "dark regions, images unlike the training scenes); their confidence does not show it",
         RuntimeWarning,
         stacklevel=3,
     )

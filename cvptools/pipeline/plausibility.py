@@ -24,6 +24,11 @@ ratio is below :data:`RATIO_THRESHOLD`, else ``"implausible"``.
 This catches what the end-plane check of :class:`~cvptools.models.CVPMVSNet` does not: with
 the bundled weights a range entirely nearer or farther than the scene leaves little
 probability on the first and last planes and a high confidence, yet the depth is wrong.
+The test judges the depth, not the range: depth maps that are wrong for another reason fail
+it too. On the Middlebury templeSparseRing at 320x240, whose box-derived range is right, 9 of
+16 views are implausible (median ratio 0.89): the bundled weights give poor depth there (7.5%
+of the pixels geometrically consistent at 640x480); all 11 views of fountain-P11 at 384x256
+are plausible (0.46-0.70).
 
 Thresholds, chosen on the validation split (:data:`cvptools.data.synthetic.VAL_SEEDS`) with
 the bundled weights, are documented at each constant. The cost is three warps of each source
