@@ -153,19 +153,11 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from cvptools.cli import flag_errors
-    from cvptools.pipeline.infer import describe_execution, infer_scene, open_scenes
+    from cvptools.commands.reconstruct import open_scenes_or_hint
+    from cvptools.pipeline.infer import describe_execution, infer_scene
 
     settings = settings_from_args(args)  # the flags first, then the scenes, then the network
-    try:
-        scenes = open_scenes(args.scene)  # validate every scene before loading the network
-    except FileNotFoundError as exc:
-        from cvptools.cli import CLIError
-        from cvptools.commands.reconstruct import colmap_workspace_hint
-
-        hint = colmap_workspace_hint(args.scene)
-        if hint is None:
-            raise
-        raise CLIError(f"{exc}; {hint}") from None
+    scenes = open_scenes_or_hint(args.scene)
     model, device, rank, world = model_from_args(args)
     settings = dataclasses.replace(settings, device=device)
     if rank == 0:

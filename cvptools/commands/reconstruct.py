@@ -6,7 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
-__all__ = ["register", "run", "print_reports", "colmap_workspace_hint", "EVAL_FLAGS"]
+__all__ = ["register", "run", "print_reports", "colmap_workspace_hint", "open_scenes_or_hint",
+           "EVAL_FLAGS"]
 
 #: Evaluation fields of :class:`~cvptools.pipeline.reconstruct.ReconstructSettings` -> flags.
 EVAL_FLAGS = {"threshold": "--threshold", "dtu_eval": "--dtu-eval"}
@@ -112,14 +113,34 @@ def colmap_workspace_hint(path: str | Path) -> str | None:
     return None
 
 
+def open_scenes_or_hint(path: str | Path) -> list:
+    """The scenes at ``path`` (:func:`cvptools.pipeline.infer.open_scenes`), validated before
+    any network is loaded.
+
+    Raises:
+        CLIError: ``path`` holds no MVSNet-layout scene but is a COLMAP workspace: the
+            reader's message with :func:`colmap_workspace_hint`'s command appended.
+        FileNotFoundError: anything else the reader refuses.
+    """
+    from cvptools.cli import CLIError
+    from cvptools.pipeline.infer import open_scenes
+
+    try:
+        return open_scenes(path)
+    except FileNotFoundError as exc:
+        hint = colmap_workspace_hint(path)
+        if hint is None:
+            raise
+        raise CLIError(f"{exc}; {hint}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the reconstruction; returns the exit status."""
     import dataclasses
 
-    from cvptools.cli import CLIError, flag_errors
+    from cvptools.cli import flag_errors
     from cvptools.commands.fuse import fusion_from_args
     from cvptools.commands.infer import INPUT_FLAGS, model_from_args, settings_from_args
-    from cvptools.pipeline.infer import open_scenes
     from cvptools.pipeline.reconstruct import ReconstructSettings, reconstruct_scenes
 
     infer = settings_from_args(args)  # the flags first, then the scenes, then the network
@@ -130,13 +151,7 @@ def run(args: argparse.Namespace) -> int:
     with flag_errors(EVAL_FLAGS):
         settings = ReconstructSettings(infer, fusion=fusion, evaluate=not args.no_eval,
                                        threshold=args.threshold, dtu_eval=args.dtu_eval)
-    try:
-        scenes = open_scenes(args.scene)  # validate every scene before loading the network
-    except FileNotFoundError as exc:
-        hint = colmap_workspace_hint(args.scene)
-        if hint is None:
-            raise
-        raise CLIError(f"{exc}; {hint}") from None
+    scenes = open_scenes_or_hint(args.scene)
     model, device, rank, world = model_from_args(args)
     settings = dataclasses.replace(settings, infer=dataclasses.replace(infer, device=device))
     with flag_errors({**INPUT_FLAGS, **EVAL_FLAGS}):
