@@ -44,6 +44,8 @@ def main() -> None:
     p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     p.add_argument("--upsampling", default=None, choices=("bicubic", "select"),
                    help="CVPConfig.upsampling (default: the checkpoint's)")
+    p.add_argument("--selection-views", type=int, default=None,
+                   help="CVPConfig.selection_views (default: the checkpoint's)")
     p.add_argument("--norm-stats", default=None, choices=("running", "volume"),
                    help="CVPConfig.norm_stats (default: the checkpoint's)")
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
@@ -76,6 +78,8 @@ def main() -> None:
         overrides["upsampling"] = args.upsampling
     if args.norm_stats:
         overrides["norm_stats"] = args.norm_stats
+    if args.selection_views is not None:
+        overrides["selection_views"] = args.selection_views
     if args.engine:
         overrides["engine"] = args.engine
     seeds = SPLIT_SEEDS[args.split]

@@ -25,7 +25,8 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 
 __all__ = ["main", "build_parser", "CLIError", "COMMANDS", "flag_errors", "name_flags",
-           "check_output_file", "describe_error", "add_threads_argument"]
+           "check_output_file", "describe_error", "add_threads_argument",
+           "GOVERNED_COMMANDS"]
 
 #: Subcommand modules under ``cvptools.commands``, in the order ``--help`` lists them.
 COMMANDS = (
@@ -151,26 +152,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _threads(text: str) -> int:
+def _threads(text: str) -> int | str:
+    if text == "auto":
+        return text
     try:
         value = int(text)
     except ValueError:
         value = 0
     if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an int >= 1 or 'auto', got {text!r}")
     return value
 
 
+#: Subcommands whose per-view loop takes ``--threads auto``'s governor.
+GOVERNED_COMMANDS = ("infer", "reconstruct")
+
+
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--threads N`` (CPU threads for torch's operators) to a subcommand's parser;
+    """Add ``--threads N|auto`` (CPU threads for torch's operators) to a subcommand's parser;
     :func:`main` applies it with :func:`cvptools.runtime.set_cpu_threads` before the command
-    runs. Every subcommand gets it from :func:`build_parser`."""
+    runs (``auto``: the cores available, and for :data:`GOVERNED_COMMANDS` a
+    :class:`~cvptools.runtime.ThreadGovernor` in ``args.thread_governor`` that adapts the
+    count between views). Every subcommand gets it from :func:`build_parser`."""
     from cvptools.runtime import available_cores
 
     parser.add_argument(
         "--threads", type=_threads, default=None, metavar="N",
         help=f"CPU threads for the computation (default: the cores available to this "
-             f"process, {available_cores()} here)",
+             f"process, {available_cores()} here); 'auto' for infer and reconstruct: start "
+             f"there and use one thread less while other processes hold the cores (measured "
+             f"per view, tried again every 8 views)",
     )
 
 
@@ -184,7 +195,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cvptools.runtime import set_cpu_threads, tune_cpu_allocator
 
     tune_cpu_allocator()  # fewer page faults, bounded resident memory (see runtime)
-    set_cpu_threads(getattr(args, "threads", None))
+    threads = getattr(args, "threads", None)
+    count = set_cpu_threads(None if threads == "auto" else threads)
+    if threads == "auto" and args.command in GOVERNED_COMMANDS:
+        from cvptools.runtime import ThreadGovernor
+
+        args.thread_governor = ThreadGovernor(max_threads=count)
     try:
         return int(args.func(args) or 0)
     except (CLIError, ValueError, OSError) as exc:

@@ -13,7 +13,8 @@ fragmentation). The ``cvptools`` command line calls it at start with the default
 
 It changes the whole process, so the library never calls it: a program embedding cvptools
 calls it once if it wants the same behaviour. The same holds for :func:`set_cpu_threads`,
-which the command line applies for its ``--threads`` option.
+which the command line applies for its ``--threads`` option, and for
+:class:`ThreadGovernor`, which ``--threads auto`` hands to the per-view loops.
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ import functools
 import os
 
 __all__ = [
-    "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "available_cores", "release_free_heap",
-    "set_cpu_threads", "tune_cpu_allocator",
+    "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "ThreadGovernor", "available_cores",
+    "cpu_wait_times", "release_free_heap", "set_cpu_threads", "tune_cpu_allocator",
 ]
 
 #: Blocks of at least this many bytes are mmapped (and unmapped when freed): 16 MiB.
@@ -151,3 +152,126 @@ def set_cpu_threads(threads: int | None = None) -> int:
         raise ValueError(f"threads must be None or an int >= 1, got {threads!r}")
     torch.set_num_threads(threads)
     return torch.get_num_threads()
+
+
+def cpu_wait_times() -> dict[int, tuple[int, int]] | None:
+    """Per thread of this process: ``(ns on a CPU, ns runnable but waiting for one)``.
+
+    Read from Linux's ``/proc/self/task/*/schedstat``. The waiting time grows only when the
+    process has more runnable threads than the CPUs give it: other processes hold them.
+
+    Returns:
+        ``{thread id: (running ns, waiting ns)}``, or None where the kernel does not provide
+        it (not Linux, or a kernel without scheduler statistics).
+    """
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return None
+    out = {}
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                fields = f.read().split()
+            out[int(tid)] = (int(fields[0]), int(fields[1]))
+        except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+            continue
+    return out or None
+
+
+def _wait_share(before: dict, after: dict) -> float:
+    """Share of the runnable time of the threads in both samples spent waiting for a CPU."""
+    run = wait = 0
+    for tid, (r, w) in after.items():
+        if tid in before:
+            run += r - before[tid][0]
+            wait += w - before[tid][1]
+    return wait / (run + wait) if run + wait > 0 else 0.0
+
+
+class ThreadGovernor:
+    """Chooses torch's CPU thread count between units of work (views) from contention.
+
+    OpenMP splits each operation evenly over its threads, and a thread that shares its core
+    with another process makes the others wait for it: beside one busy process on 2 cores,
+    two threads are slower than one. The governor measures, over each unit of work, the share
+    of this process's runnable time spent waiting for a CPU (:func:`cpu_wait_times`). Above
+    ``max_wait_share`` it tries one thread less for the next unit; every ``probe_every``
+    units below the maximum it tries one thread more, so the count comes back when the other
+    process ends. A tried count is kept only if its unit ran faster per work item than the
+    last unit at the previous count (after a drop that did not help, no drop is tried for
+    ``probe_every`` units). Each change calls
+    :func:`set_cpu_threads`, which is process-wide: the library uses a governor only where
+    the caller hands one over (``cvptools infer --threads auto``).
+
+    Args:
+        max_threads: the most threads (default: :func:`available_cores`), >= 1.
+        max_wait_share: waiting share above which a thread is dropped, in (0, 1).
+        probe_every: units of work between tries of one thread more, >= 1.
+
+    Attributes:
+        threads: the count now in effect (after :meth:`start`).
+        history: ``(threads, seconds per item, waiting share)`` of every finished unit.
+
+    Example:
+        >>> gov = ThreadGovernor()
+        >>> gov.start()                      # doctest: +SKIP
+        >>> for view in views:               # doctest: +SKIP
+        ...     t = time.perf_counter(); run(view)
+        ...     gov.finished(time.perf_counter() - t)
+    """
+
+    def __init__(self, max_threads: int | None = None, max_wait_share: float = 0.2,
+                 probe_every: int = 8) -> None:
+        if max_threads is None:
+            max_threads = available_cores()
+        if isinstance(max_threads, bool) or not isinstance(max_threads, int) or max_threads < 1:
+            raise ValueError(f"max_threads must be None or an int >= 1, got {max_threads!r}")
+        if not 0 < max_wait_share < 1:
+            raise ValueError(f"max_wait_share must be in (0, 1), got {max_wait_share!r}")
+        if isinstance(probe_every, bool) or not isinstance(probe_every, int) or probe_every < 1:
+            raise ValueError(f"probe_every must be an int >= 1, got {probe_every!r}")
+        self.max_threads, self.max_wait_share = max_threads, max_wait_share
+        self.probe_every = probe_every
+        self.threads = max_threads
+        self.history: list[tuple[int, float, float]] = []
+        self._speed: dict[int, float] = {}  # latest seconds per item at each count
+        self._since_change = 0
+        self._tried_from: int | None = None  # the count before the unit being judged
+        self._hold = 0  # units left in which a drop is not tried again
+        self._sample: dict | None = None
+
+    def start(self) -> int:
+        """Apply the current count and begin measuring the next unit; returns the count."""
+        self.threads = set_cpu_threads(self.threads)
+        self._sample = cpu_wait_times()
+        return self.threads
+
+    def finished(self, seconds: float, items: float = 1.0) -> int:
+        """Record a unit of ``items`` work items done in ``seconds``, choose and apply the
+        count for the next unit (and begin measuring it); returns that count."""
+        after = cpu_wait_times()
+        share = (_wait_share(self._sample, after)
+                 if self._sample is not None and after is not None else 0.0)
+        per_item = seconds / max(items, 1e-12)
+        n = self.threads
+        self.history.append((n, per_item, share))
+        self._speed[n] = per_item
+        self._since_change += 1
+        if self._tried_from is not None:  # judge the unit after a change
+            base, self._tried_from = self._tried_from, None
+            nxt = n if per_item < self._speed.get(base, float("inf")) else base
+            if nxt == base and base > n:  # dropping did not help: no drop for a while
+                self._hold = self.probe_every
+        elif share > self.max_wait_share and n > 1 and self._hold <= 0:
+            self._tried_from, nxt = n, n - 1
+        elif n < self.max_threads and self._since_change >= self.probe_every:
+            self._tried_from, nxt = n, n + 1
+        else:
+            nxt = n
+        self._hold -= 1
+        if nxt != n:
+            self._since_change = 0
+            self.threads = set_cpu_threads(nxt)
+        self._sample = cpu_wait_times()
+        return self.threads

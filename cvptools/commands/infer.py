@@ -164,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"running on {describe_execution(model, device)}", flush=True)
     for scene in scenes:
         with flag_errors(INPUT_FLAGS):
-            r = infer_scene(scene, args.out, model, settings, rank=rank, world_size=world)
+            r = infer_scene(scene, args.out, model, settings, rank=rank, world_size=world,
+                            threads=getattr(args, "thread_governor", None))
         if rank == 0:
             h, w = r.plan.size
             speed = f", {r.seconds_per_view:.2f} s/view" if r.computed else ""

@@ -156,7 +156,8 @@ def run(args: argparse.Namespace) -> int:
     settings = dataclasses.replace(settings, infer=dataclasses.replace(infer, device=device))
     with flag_errors({**INPUT_FLAGS, **EVAL_FLAGS}):
         reports = reconstruct_scenes(scenes, args.out, model, settings, rank=rank,
-                                     world_size=world)
+                                     world_size=world,
+                                     threads=getattr(args, "thread_governor", None))
     if rank == 0:
         print_reports(reports, settings.threshold, None if args.no_eval else args.out)
     return 0

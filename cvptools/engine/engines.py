@@ -37,9 +37,12 @@ class Engine(abc.ABC):
         feature_net: nn.Module,
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
+        beside_volume: bool = False,
     ) -> torch.Tensor:
         """Features of ``(N, 3, H, W)`` images: ``(N, F, H, W)`` in ``memory_format``, in the
-        active autocast dtype when autocast is on, else ``images.dtype``."""
+        active autocast dtype when autocast is on, else ``images.dtype``. ``beside_volume``:
+        the call runs while a cost volume's buffers are held (a source view streamed into
+        it), so an engine may trade a little speed for less working memory."""
 
     @abc.abstractmethod
     def regularize(
@@ -64,7 +67,8 @@ class Engine(abc.ABC):
 
     def before_volume(self) -> None:
         """Called by the model before it builds a volume-sized tensor (each level's cost
-        volume); an engine may release memory here. Does nothing by default."""
+        volume) and before each source view's features made beside it; an engine may release
+        memory here. Does nothing by default."""
         return None
 
 
@@ -98,6 +102,7 @@ class PlainEngine(Engine):
         feature_net: nn.Module,
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
+        beside_volume: bool = False,
     ) -> torch.Tensor:
         return _plain_features(feature_net, images, memory_format)
 
@@ -124,6 +129,10 @@ class FastEngine(Engine):
         tile_pixels: most pixels per feature-network conv call (a tile's window with its
             halo of one pixel per conv); None runs the whole batch at once. 2^16 px of the
             widest (64-channel) layer is 16 MiB of float32 activations per call.
+        beside_volume_tile_pixels: the same for a source view whose features are made while
+            a cost volume's running sums are held (``features(..., beside_volume=True)``):
+            2^14 px keeps the working memory beside them near 4 MiB a layer, at the cost of
+            more halo pixels (about 10% more feature time for those views only).
         chunk_bytes: cost volumes whose full-resolution buffer (the widest full-resolution
             channel count, the compute dtype) exceeds this many bytes stream through the
             regulariser in chunks of rows so sized (the encoder's 6 overlap rows included);
@@ -133,20 +142,22 @@ class FastEngine(Engine):
             is a small share of the work.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
-        release_heap: before each cost volume, give the C heap's free pages back to the
-            system (:func:`cvptools.runtime.release_free_heap`, glibc only): freed
-            activations held in the heap's free lists otherwise add ~0.1 GiB to the peak
-            memory of a 640x480 forward. No allocator setting changes.
+        release_heap: before each cost volume and each source view streamed into it, give
+            the C heap's free pages back to the system
+            (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held
+            in the heap's free lists otherwise add ~0.1 GiB to the peak memory of a 640x480
+            forward. No allocator setting changes.
     """
 
     tile_pixels: int | None = 2**16
+    beside_volume_tile_pixels: int | None = 2**14
     chunk_bytes: int | None = 16 << 20
     channels_last: bool = True
     release_heap: bool = True
     name: ClassVar[str] = "fast"
 
     def __post_init__(self) -> None:
-        for field in ("tile_pixels", "chunk_bytes"):
+        for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             v = getattr(self, field)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{field} must be None or an int >= 1, got {v!r}")
@@ -163,11 +174,12 @@ class FastEngine(Engine):
         feature_net: nn.Module,
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
+        beside_volume: bool = False,
     ) -> torch.Tensor:
         if not feat.can_run_fast(feature_net):
             return _plain_features(feature_net, images, memory_format)
-        return feat.fast_features(feature_net, images, memory_format, self.tile_pixels,
-                                  self.channels_last)
+        tile = self.beside_volume_tile_pixels if beside_volume else self.tile_pixels
+        return feat.fast_features(feature_net, images, memory_format, tile, self.channels_last)
 
     def regularize(
         self,

@@ -64,14 +64,20 @@ class CVPConfig:
         upsampling: how a finer level gets its starting depth: ``"bicubic"`` (the paper) or
             ``"select"``: bicubic, then at coarse depth discontinuities the best-matching of
             the pixel's 25 coarse neighbours (:func:`~cvptools.layers.select_depth_candidates`,
-            scored on the 2 best-matching source views), against the foreground fattening at
-            object boundaries that no residual search can undo. ``"select"`` keeps a level's
-            features of all views at once (memory grows with V by ``V F H W`` floats); its
-            measured effect and cost are in ``cvptools/weights/README.md``.
+            scored on the 2 best-matching of the first ``selection_views`` source views),
+            against the foreground fattening at object boundaries that no residual search can
+            undo. ``"select"`` keeps a level's features of the reference and those sources
+            while the level runs (``(1 + selection_views) F H W`` floats; the other sources'
+            features are made when the cost volume reads them); its measured effect and cost
+            are in ``cvptools/weights/README.md``.
         propagation_passes: with ``"select"``, passes of the same selection run at each
             refined level on that level's own depth estimate (factor 1, radius 2), each moving
             a blurred boundary up to 2 px towards the better match (3). The level's output
             depth is the propagated one; its confidence is that of the soft-argmax. 0: none.
+        selection_views: with ``"select"``, how many source views (the first, i.e. the
+            best-ranked of the view selection) score the candidates (4, >= 1). With up to
+            that many sources every source is used; beyond it the selection's memory stays
+            flat in the number of views.
         legacy: ``None`` (paper numerics) or a :class:`~cvptools.models.legacy.LegacyOptions`
             reproducing the released implementation's numerics (``True`` = all switches,
             a dict as written by :meth:`to_dict` is accepted).
@@ -93,6 +99,7 @@ class CVPConfig:
     norm_stats: str = "running"
     upsampling: str = "bicubic"
     propagation_passes: int = 3
+    selection_views: int = 4
     legacy: LegacyOptions | None = None
     engine: str = "auto"
 
@@ -115,6 +122,10 @@ class CVPConfig:
         if type(self.propagation_passes) is not int or self.propagation_passes < 0:
             raise ValueError(
                 f"propagation_passes must be an int >= 0, got {self.propagation_passes!r}"
+            )
+        if type(self.selection_views) is not int or self.selection_views < 1:
+            raise ValueError(
+                f"selection_views must be an int >= 1, got {self.selection_views!r}"
             )
         if self.norm_stats not in NORM_STATS:
             raise ValueError(f"norm_stats must be one of {NORM_STATS}, got {self.norm_stats!r}")

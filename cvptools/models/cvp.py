@@ -110,8 +110,9 @@ class CVPMVSNet(nn.Module):
     (``config.legacy``, a :class:`~cvptools.models.LegacyOptions` consulted for the level
     intrinsics, the hypotheses, the variance and the confidence). The convolution stacks run
     on the engine ``config.engine`` names (:mod:`cvptools.engine`). In inference (autograd
-    off) each view's features are computed when the cost volume needs them, so peak memory
-    does not grow with the number of views.
+    off) each source view's features are computed when the cost volume needs them (those of
+    the ``config.selection_views`` sources the selecting upsampling scores are kept for the
+    level), so peak memory does not grow with the number of views.
 
     Input sizes: ``H`` and ``W`` must be divisible by ``2^levels`` (every level halves, and
     the 3D CNN's stride-2 stage needs an even coarsest size). Other sizes are refused with a
@@ -156,13 +157,17 @@ class CVPMVSNet(nn.Module):
             return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _features(self, engine: Engine, images: torch.Tensor, low_precision: bool) -> torch.Tensor:
+    def _features(
+        self, engine: Engine, images: torch.Tensor, low_precision: bool,
+        beside_volume: bool = False,
+    ) -> torch.Tensor:
         """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``,
         channels-last per view (the layout the warping reads fastest)."""
         B, V = images.shape[:2]
         with self._autocast(images.device, low_precision):
             f = engine.features(
-                self.feature_net, images.flatten(0, 1), memory_format=torch.channels_last
+                self.feature_net, images.flatten(0, 1), memory_format=torch.channels_last,
+                beside_volume=beside_volume,
             )
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
@@ -340,11 +345,19 @@ class CVPMVSNet(nn.Module):
             lp = level < levels - fp32_levels
             cams_l = level_cameras(cams, level, opts.intrinsics_scaling)
             ref_l, srcs_l = cams_l.view(0), cams_l[:, 1:]
-            x = pyramid[level]
+            x = pyramid.pop()  # this level's images; the coarser ones are not kept
             select = cfg.upsampling == "select" and depth is not None
-            # All views at once where autograd or the selection needs them; otherwise each
-            # view's features are computed when the cost volume reads them.
-            feats = self._features(engine, x, lp) if grad or select else None
+            # The selection scores on the first `keep` sources; their features and the
+            # reference's stay for the level. Without autograd every other source's features
+            # are made when the cost volume reads them, so memory is flat in V.
+            keep = min(V - 1, cfg.selection_views) if select else 0
+            if grad:
+                feats = self._features(engine, x, lp)
+                src_f = feats[:, 1:]
+            else:
+                feats = self._features(engine, x[:, :1 + keep], lp)
+                src_f = self._view_features(engine, x, lp, feats[:, 1:])
+            ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
             if depth is None:
                 hyp = coarse_planes(
                     depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes,
@@ -356,22 +369,17 @@ class CVPMVSNet(nn.Module):
                 hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
                 if select:
                     chosen = select_depth_candidates(
-                        up, depth, feats[:, 0], feats[:, 1:], ref_l, srcs_l, rng.span
+                        up, depth, ref_f, kept_f, ref_l, kept_cams, rng.span
                     )
                     if chosen is not up:
                         up = chosen
                         hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
-            if feats is not None:
-                ref_f, src_f = feats[:, 0], feats[:, 1:]
-            else:
-                ref_f = self._features(engine, x[:, :1], lp)[:, 0]
-                src_f = self._view_features(engine, x, lp)
             engine.before_volume()
             cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp, opts.variance_options())
             passes = cfg.propagation_passes if select else 0
+            del x, src_f, feats
             if not passes:
-                del feats, ref_f, src_f
-            del x
+                del ref_f, kept_f
             logits = self._regularize(engine, cost, lp, step=levels - 1 - level)
             del cost
             depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
@@ -382,10 +390,10 @@ class CVPMVSNet(nn.Module):
             del prob
             for _ in range(passes):  # the same selection on this level's own estimate
                 depth = select_depth_candidates(
-                    depth, depth, ref_f, src_f, ref_l, srcs_l, rng.span
+                    depth, depth, ref_f, kept_f, ref_l, kept_cams, rng.span
                 )
             if passes:
-                del feats, ref_f, src_f
+                del ref_f, kept_f
             per_level[level] = (depth, conf, hyp, rng, up, logits)
         out = CVPOutput(depth=per_level[0][0], confidence=per_level[0][1])
         for level in range(levels):
@@ -399,12 +407,16 @@ class CVPMVSNet(nn.Module):
         return out
 
     def _view_features(
-        self, engine: Engine, images: torch.Tensor, low_precision: bool
+        self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor
     ) -> Iterable[torch.Tensor]:
-        """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)``, made when
-        read (only one view's features exist at a time)."""
-        for i in range(1, images.shape[1]):
-            yield self._features(engine, images[:, i:i + 1], low_precision)[:, 0]
+        """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)``: those of the
+        first ``K`` sources from ``made`` ``(B, K, F, h, w)``, the others made when read, beside
+        the cost volume's sums (only one of them exists at a time)."""
+        for i in range(made.shape[1]):
+            yield made[:, i]
+        for i in range(1 + made.shape[1], images.shape[1]):
+            engine.before_volume()  # the previous view's freed temporaries go back first
+            yield self._features(engine, images[:, i:i + 1], low_precision, True)[:, 0]
 
     # ------------------------------------------------------------------ weights
     def save(self, path: str | Path, **extra) -> None:

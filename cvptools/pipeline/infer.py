@@ -100,6 +100,7 @@ from cvptools.pipeline.plausibility import (
     range_plausibility,
     scene_verdict,
 )
+from cvptools.runtime import ThreadGovernor
 
 __all__ = [
     "MIN_SIZE",
@@ -747,6 +748,7 @@ def infer_scene(
     view_ids: Sequence[int] | None = None,
     rank: int = 0,
     world_size: int = 1,
+    threads: ThreadGovernor | None = None,
 ) -> InferenceResult:
     """Depth and confidence of every view of one scene (see the module docstring).
 
@@ -759,6 +761,9 @@ def infer_scene(
         view_ids: restrict to these views (default: all views of ``pair.txt``).
         rank: this process's rank; it handles views ``rank::world_size``.
         world_size: number of processes.
+        threads: a :class:`~cvptools.runtime.ThreadGovernor` that sets torch's CPU thread
+            count (process-wide) before each computed view from the contention of the
+            previous ones; None leaves the thread count alone.
 
     Returns:
         An :class:`InferenceResult`; its ``timing`` is what rank 0 writes to ``infer.json``
@@ -818,6 +823,8 @@ def infer_scene(
     result = InferenceResult(scene.name, out_dir, plan)
     bar = tqdm(mine, desc=scene.name, unit="view", disable=not (progress and rank == 0))
     (th, tw), crop_box = plan.resized, plan.crop
+    if threads is not None:
+        threads.start()
     for vid in bar:
         paths = view_paths(out_dir, vid)
         if not overwrite and view_finished(out_dir, vid, plan.size):
@@ -838,7 +845,10 @@ def infer_scene(
             )
         depth = out.depth[0].float().cpu().numpy()
         conf = out.confidence[0].float().cpu().numpy()
-        result.seconds += time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        result.seconds += seconds
+        if threads is not None:  # per megapixel: scenes of other sizes compare
+            threads.finished(seconds, plan.size[0] * plan.size[1] / 1e6)
         if settings.range_check:
             t0 = time.perf_counter()
             with torch.inference_mode():
@@ -887,6 +897,7 @@ def infer_scenes(
     *,
     rank: int = 0,
     world_size: int = 1,
+    threads: ThreadGovernor | None = None,
 ) -> list[InferenceResult]:
     """:func:`infer_scene` over every scene :func:`discover_scenes` finds under ``path``.
 
@@ -899,10 +910,12 @@ def infer_scenes(
         settings: the :class:`InferSettings` of every scene.
         rank: this process's rank (see :func:`infer_scene`).
         world_size: number of processes.
+        threads: a :class:`~cvptools.runtime.ThreadGovernor` (see :func:`infer_scene`).
     """
     _check_call(model, settings, rank, world_size)
     scenes = open_scenes(path)
-    return [infer_scene(s, out_root, model, settings, rank=rank, world_size=world_size)
+    return [infer_scene(s, out_root, model, settings, rank=rank, world_size=world_size,
+                        threads=threads)
             for s in scenes]
 
 

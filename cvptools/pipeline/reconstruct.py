@@ -55,6 +55,7 @@ from cvptools.pipeline.infer import (
     open_scenes,
     view_paths,
 )
+from cvptools.runtime import ThreadGovernor
 
 __all__ = ["ReconstructSettings", "SceneReport", "reconstruct", "reconstruct_scene",
            "reconstruct_scenes", "wait_for_views"]
@@ -187,6 +188,7 @@ def reconstruct_scene(
     *,
     rank: int = 0,
     world_size: int = 1,
+    threads: ThreadGovernor | None = None,
 ) -> SceneReport | None:
     """Infer, fuse and evaluate one scene (module docstring).
 
@@ -197,6 +199,8 @@ def reconstruct_scene(
         settings: inference, fusion and evaluation settings (:class:`ReconstructSettings`).
         rank: this process's rank (see :func:`~cvptools.pipeline.infer.infer_scene`).
         world_size: number of processes.
+        threads: a :class:`~cvptools.runtime.ThreadGovernor` for the inference (see
+            :func:`~cvptools.pipeline.infer.infer_scene`).
 
     Returns:
         A :class:`SceneReport` on rank 0, None on other ranks.
@@ -214,7 +218,8 @@ def reconstruct_scene(
     fusion = settings.fusion
     if fusion is None:
         fusion = fusion_params("synthetic" if synthetic_meta.is_file() else "dtu")
-    inf = infer_scene(scene, out_root, model, settings.infer, rank=rank, world_size=world_size)
+    inf = infer_scene(scene, out_root, model, settings.infer, rank=rank, world_size=world_size,
+                      threads=threads)
     if world_size > 1:
         wait_for_views(inf.out_dir, scene.view_ids)
     if rank != 0:
@@ -274,11 +279,12 @@ def reconstruct_scenes(
     *,
     rank: int = 0,
     world_size: int = 1,
+    threads: ThreadGovernor | None = None,
 ) -> dict[str, SceneReport]:
     """:func:`reconstruct_scene` over ``scenes`` (folders or
-    :class:`~cvptools.data.scene.MVSScene`) with the same ``settings``; with
-    ``settings.evaluate`` writes ``out_root/metrics.json`` (per scene and the mean of the
-    cloud metrics).
+    :class:`~cvptools.data.scene.MVSScene`) with the same ``settings`` (and ``threads``
+    governor); with ``settings.evaluate`` writes ``out_root/metrics.json`` (per scene and the
+    mean of the cloud metrics).
 
     Returns:
         ``{scene: report}`` (empty on ranks other than 0).
@@ -286,7 +292,8 @@ def reconstruct_scenes(
     _check_settings(settings)
     reports = {}
     for s in scenes:
-        r = reconstruct_scene(s, out_root, model, settings, rank=rank, world_size=world_size)
+        r = reconstruct_scene(s, out_root, model, settings, rank=rank, world_size=world_size,
+                              threads=threads)
         if r is not None:
             reports[r.scene] = r
     if reports and settings.evaluate:
@@ -305,10 +312,11 @@ def reconstruct(
     *,
     rank: int = 0,
     world_size: int = 1,
+    threads: ThreadGovernor | None = None,
 ) -> dict[str, SceneReport]:
     """:func:`reconstruct_scenes` over every scene under ``path`` (one scene, a folder of
     scenes, DTU test or Tanks and Temples layout). All scenes are opened (validated) before
     inference starts."""
     _check_settings(settings)
     return reconstruct_scenes(open_scenes(path), out_root, model, settings, rank=rank,
-                              world_size=world_size)
+                              world_size=world_size, threads=threads)

@@ -98,3 +98,33 @@ def test_tile_planner_skips_only_repeated_plans(h, w, depth, budget, halo, align
     want = _plan_every_row_count(h, w, depth, budget, halo, align)
     assert plan_tiles(h, w, depth, budget, halo, align) == want
     assert plan_tiles(h, w, depth, budget, halo, align) == want  # cached
+
+
+def test_features_beside_a_volume_use_their_own_tiles(monkeypatch):
+    """``beside_volume=True`` tiles by ``beside_volume_tile_pixels`` (same values); the
+    default call by ``tile_pixels``; both knobs are validated."""
+    import cvptools.engine.features as features_module
+
+    budgets = []
+    inner = features_module.tiling.plan_tiles
+
+    def spy(h, w, d, budget, halo, align=1):
+        budgets.append(budget)
+        return inner(h, w, d, budget, halo, align)
+
+    monkeypatch.setattr(features_module.tiling, "plan_tiles", spy)
+    torch.manual_seed(0)
+    net = FeatureNet().eval()
+    x = torch.rand(1, 3, 40, 52)
+    engine = FastEngine(tile_pixels=1000, beside_volume_tile_pixels=600)
+    with torch.no_grad():
+        want = net(x)
+        got = engine.features(net, x, beside_volume=True)
+        assert budgets == [600]
+        engine.features(net, x)
+        assert budgets == [600, 1000]
+        assert PlainEngine().features(net, x, beside_volume=True).shape == want.shape
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="beside_volume_tile_pixels"):
+            FastEngine(beside_volume_tile_pixels=bad)

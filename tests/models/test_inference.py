@@ -94,3 +94,80 @@ def test_inference_holds_one_source_view_of_features_at_a_time():
         net(*_args(s))
     assert len(made) == 2 * V
     assert alive == [0] * (2 * V)
+
+
+def _select_net_and_sample(views, selection_views):
+    s = plane_sample(views=views, height=32, width=40, batch=2)
+    torch.manual_seed(3)  # noisy images: a noisy depth, discontinuities for the selection
+    s["images"] = (s["images"] + 0.3 * torch.rand_like(s["images"])).clamp(0, 1)
+    cfg = CVPConfig(levels=2, coarse_planes=16, upsampling="select",
+                    selection_views=selection_views)
+    return calibrate(CVPMVSNet(cfg), _args(s)), s
+
+
+def _spy_selection(monkeypatch):
+    """Record (source cameras' extrinsics, changed pixels) of every selection call."""
+    calls = []
+    inner = cvp_module.select_depth_candidates
+
+    def spy(up, coarse, ref_f, src_f, ref, srcs, span, *a, **kw):
+        n = src_f.shape[1] if isinstance(src_f, torch.Tensor) else len(src_f)
+        assert srcs.batch_shape[1] == n
+        out = inner(up, coarse, ref_f, src_f, ref, srcs, span, *a, **kw)
+        calls.append((srcs.extrinsics.clone(), int((out != up).sum())))
+        return out
+
+    monkeypatch.setattr(cvp_module, "select_depth_candidates", spy)
+    return calls
+
+
+def test_select_inference_with_streamed_sources_matches_the_plain_forward(monkeypatch):
+    """With more sources than selection_views, inference keeps the first ones' features and
+    streams the rest into the cost volume; the result is the all-views-at-once forward's, and
+    the selection scores on the first selection_views sources in both."""
+    net, s = _select_net_and_sample(views=5, selection_views=2)
+    calls = _spy_selection(monkeypatch)
+    with torch.enable_grad():
+        plain = net(*_args(s))
+    with torch.no_grad():
+        fast = net(*_args(s))
+    _compare(fast, plain)
+    assert len(calls) == 2 * (1 + net.config.propagation_passes)  # one refined level
+    for extrinsics, _ in calls:
+        torch.testing.assert_close(extrinsics, s["extrinsics"][:, 1:3], rtol=0, atol=0)
+    assert sum(changed for _, changed in calls) > 0  # the selection did choose
+    calls.clear()
+    three, s3 = _select_net_and_sample(views=3, selection_views=4)
+    with torch.no_grad():
+        three(*_args(s3))
+    for extrinsics, _ in calls:  # fewer sources than selection_views: all of them
+        torch.testing.assert_close(extrinsics, s3["extrinsics"][:, 1:], rtol=0, atol=0)
+    assert calls
+
+
+def test_select_inference_streams_the_sources_beyond_selection_views():
+    """With upsampling="select", inference makes the reference's and the first
+    selection_views sources' features in one call and every other source's alone, none of
+    those alive when the next is made."""
+    V, K = 6, 2
+    cfg = CVPConfig(levels=2, coarse_planes=8, feature_channels=(4, 4), upsampling="select",
+                    selection_views=K)
+    net = CVPMVSNet(cfg).eval()
+    s = plane_sample(views=V, height=16, width=20)
+    sizes, streamed, alive = [], [], []
+    inner = net.feature_net.forward
+
+    def spy(x, **kwargs):
+        sizes.append(x.shape[0])
+        f = inner(x, **kwargs)
+        if x.shape[0] == 1 and len(sizes) > 1 and sizes[-2] != V:
+            alive.append(sum(r() is not None for r in streamed))
+            streamed.append(weakref.ref(f))
+        return f
+
+    net.feature_net.forward = spy
+    with torch.no_grad():
+        net(*_args(s))
+    # coarsest level: the reference, then each source alone; finer: 1 + K, then V - 1 - K
+    assert sizes == [1] + [1] * (V - 1) + [1 + K] + [1] * (V - 1 - K)
+    assert alive and all(n == 0 for n in alive[-(V - 1 - K):])

@@ -79,6 +79,12 @@ def test_upsampling_validated_and_round_trips():
             CVPConfig(propagation_passes=bad)
     cfg = CVPConfig(upsampling="select", propagation_passes=3)
     assert CVPConfig.from_dict(cfg.to_dict()) == cfg
+    for bad in (0, -2, 2.0, True):
+        with pytest.raises(ValueError, match="selection_views"):
+            CVPConfig(selection_views=bad)
+    cfg = CVPConfig(upsampling="select", selection_views=6)
+    assert CVPConfig.from_dict(cfg.to_dict()) == cfg
+    assert CVPConfig().selection_views == 4
 
 
 def test_select_upsampling_runs_in_training_and_inference(net):

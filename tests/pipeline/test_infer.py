@@ -435,3 +435,29 @@ def test_start_removes_temporaries_of_dead_runs_only(scene3, random_checkpoint, 
     infer_scene(scene3, tmp_path, net, InferSettings(num_views=2, size=(64, 80),
                                                      progress=False), view_ids=[0])
     assert not stale.exists() and live.exists() and foreign.exists()
+
+
+def test_infer_scene_reports_each_computed_view_to_the_thread_governor(
+        scene3, random_checkpoint, tmp_path):
+    class Governor:  # the interface infer_scene uses of cvptools.runtime.ThreadGovernor
+        def __init__(self):
+            self.calls = []
+
+        def start(self):
+            self.calls.append("start")
+
+        def finished(self, seconds, items):
+            self.calls.append((seconds, items))
+
+    net = load_model(random_checkpoint, planes=8, levels=2)
+    settings = InferSettings(num_views=2, progress=False)
+    gov = Governor()
+    r = infer_scene(scene3, tmp_path, net, settings, view_ids=[0, 1], threads=gov)
+    h, w = r.plan.size
+    assert gov.calls[0] == "start" and len(gov.calls) == 3
+    for seconds, items in gov.calls[1:]:  # per view: its network time, its megapixels
+        assert 0 < seconds <= r.seconds and items == pytest.approx(h * w / 1e6)
+    assert sum(s for s, _ in gov.calls[1:]) == pytest.approx(r.seconds)
+    again = Governor()
+    infer_scene(scene3, tmp_path, net, settings, view_ids=[0, 1], threads=again)
+    assert again.calls == ["start"]  # resumed: nothing computed, nothing measured

@@ -216,13 +216,15 @@ def test_init_weights_fine_tunes_from_a_saved_network(tmp_path):
 
 
 def test_bf16_training_steps_have_finite_gradients(tmp_path):
-    # 160x128 with 8 residual hypotheses puts a (B, 32, 4, 64, 80) volume through the
-    # regulariser's stride-2 stage: the shape whose oneDNN bf16 weight gradient is broken
-    cfg = tiny_cfg(height=128, width=160, residual_hypotheses=8, batch_size=1, lr=1e-3,
-                   max_steps_per_epoch=3, val_scenes=0, precision="bf16")
-    tr = Trainer(cfg, tmp_path, train_set=Repeated(4, 128, 160), progress=False, quiet=True)
+    """The trainer's bf16 steps: none skipped, finite weights. (The 160x128 shapes whose
+    oneDNN bf16 weight gradient is broken are tested against float64 in
+    tests/layers/test_bf16_conv3d.py: bf16 is emulated on most CPUs, and 3 training steps at
+    160x128 took minutes there.)"""
+    cfg = tiny_cfg(batch_size=1, lr=1e-3, max_steps_per_epoch=2, val_scenes=0,
+                   precision="bf16")
+    tr = Trainer(cfg, tmp_path, train_set=Repeated(4, 32, 40), progress=False, quiet=True)
     res = tr.fit()
-    assert res.global_step == 3
+    assert res.global_step == 2
     assert tr.extra["skipped_steps"] == 0
     assert all(torch.isfinite(p).all() for p in tr.net.parameters())
 
