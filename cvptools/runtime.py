@@ -235,7 +235,6 @@ class ThreadGovernor:
         self.probe_every = probe_every
         self.threads = max_threads
         self.history: list[tuple[int, float, float]] = []
-        self._speed: dict[int, float] = {}  # latest seconds per item at each count
         self._since_change = 0
         self._tried_from: int | None = None  # the count before the unit being judged
         self._hold = 0  # units left in which a drop is not tried again
@@ -256,11 +255,10 @@ class ThreadGovernor:
         per_item = seconds / max(items, 1e-12)
         n = self.threads
         self.history.append((n, per_item, share))
-        self._speed[n] = per_item
         self._since_change += 1
-        if self._tried_from is not None:  # judge the unit after a change
+        if self._tried_from is not None:  # judge the unit after a change against the one before
             base, self._tried_from = self._tried_from, None
-            nxt = n if per_item < self._speed.get(base, float("inf")) else base
+            nxt = n if per_item < self.history[-2][1] else base
             if nxt == base and base > n:  # dropping did not help: no drop for a while
                 self._hold = self.probe_every
         elif share > self.max_wait_share and n > 1 and self._hold <= 0:
