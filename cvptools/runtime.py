@@ -24,6 +24,8 @@ import ctypes.util
 import functools
 import os
 
+from cvptools._int_checks import check_int
+
 __all__ = [
     "DEFAULT_MMAP_THRESHOLD", "DEFAULT_TRIM_THRESHOLD", "ThreadGovernor", "available_cores",
     "cpu_wait_times", "release_free_heap", "set_cpu_threads", "tune_cpu_allocator",
@@ -148,8 +150,7 @@ def set_cpu_threads(threads: int | None = None) -> int:
         if os.environ.get("OMP_NUM_THREADS"):
             return torch.get_num_threads()
         threads = available_cores()
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be None or an int >= 1, got {threads!r}")
+    check_int(threads, "threads", optional=True)
     torch.set_num_threads(threads)
     return torch.get_num_threads()
 
@@ -225,12 +226,10 @@ class ThreadGovernor:
                  probe_every: int = 8) -> None:
         if max_threads is None:
             max_threads = available_cores()
-        if isinstance(max_threads, bool) or not isinstance(max_threads, int) or max_threads < 1:
-            raise ValueError(f"max_threads must be None or an int >= 1, got {max_threads!r}")
+        check_int(max_threads, "max_threads", optional=True)
         if not 0 < max_wait_share < 1:
             raise ValueError(f"max_wait_share must be in (0, 1), got {max_wait_share!r}")
-        if isinstance(probe_every, bool) or not isinstance(probe_every, int) or probe_every < 1:
-            raise ValueError(f"probe_every must be an int >= 1, got {probe_every!r}")
+        check_int(probe_every, "probe_every")
         self.max_threads, self.max_wait_share = max_threads, max_wait_share
         self.probe_every = probe_every
         self.threads = max_threads

@@ -1,4 +1,5 @@
-"""Flags and checks that several subcommands share (the output they write, its overwriting).
+"""Flags and checks that several subcommands share (the output they write, its overwriting,
+the ``--size`` syntax).
 
 Used by the command modules of this package only; the conventions of every command (error
 types, :func:`cvptools.cli.flag_errors`) are in :mod:`cvptools.cli`.
@@ -9,7 +10,9 @@ from __future__ import annotations
 import argparse
 import os
 
-__all__ = ["add_force_argument", "refuse_existing_output", "add_overwrite_and_quiet"]
+__all__ = [
+    "add_force_argument", "refuse_existing_output", "add_overwrite_and_quiet", "parse_size",
+]
 
 
 def add_force_argument(parser: argparse.ArgumentParser) -> None:
@@ -48,3 +51,18 @@ def add_overwrite_and_quiet(parser: argparse.ArgumentParser, existing: str) -> N
     parser.add_argument("--overwrite", action="store_true",
                         help=f"replace an existing {existing}")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` (e.g. ``"640x480"``) -> ``(width, height)`` in px.
+
+    Raises:
+        ValueError: naming ``--size``, for anything but two integers >= 1 joined by ``x``.
+    """
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must look like 640x480 (WxH in pixels), got {text!r}") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"--size must be positive, got {text!r}")
+    return w, h

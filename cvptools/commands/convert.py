@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 
-from cvptools.commands._common import add_overwrite_and_quiet
+from cvptools.commands._common import add_overwrite_and_quiet, parse_size
 
-__all__ = ["register", "run", "FLAGS", "FORMATS", "parse_size"]
+__all__ = ["register", "run", "FLAGS", "FORMATS"]
 
 #: Library argument names of the importers -> this command's flags, for their messages.
 FLAGS = {"size": "--size", "max_size": "--max-size", "num_src": "--views",
@@ -18,18 +17,6 @@ FLAGS = {"size": "--size", "max_size": "--max-size", "num_src": "--views",
 
 #: Values of ``--from``.
 FORMATS = ("strecha", "middlebury")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"WxH"`` -> ``(height, width)`` in px.
-
-    Raises:
-        argparse.ArgumentTypeError: anything but two positive integers joined by ``x``.
-    """
-    m = re.fullmatch(r"\s*([0-9]{1,6})\s*[xX]\s*([0-9]{1,6})\s*", text)
-    if m is None or int(m.group(1)) < 1 or int(m.group(2)) < 1:
-        raise argparse.ArgumentTypeError(f"expected WxH in px, e.g. 768x512, got {text!r}")
-    return int(m.group(2)), int(m.group(1))
 
 
 def register(subparsers) -> None:
@@ -51,7 +38,7 @@ def register(subparsers) -> None:
                    help="the set's format")
     p.add_argument("src", metavar="SRC", help="the set's folder (middlebury: or its par file)")
     p.add_argument("out", metavar="OUT", help="scene folder to write")
-    p.add_argument("--size", type=parse_size, default=None, metavar="WxH",
+    p.add_argument("--size", default=None, metavar="WxH",
                    help="resize every image to WxH (px; intrinsics rescaled with the "
                         "half-pixel rule); default: keep the size")
     p.add_argument("--max-size", type=int, default=None, metavar="PX",
@@ -81,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the import; returns the exit status."""
     from cvptools.cli import CLIError, flag_errors
 
-    common = dict(size=args.size, max_size=args.max_size, num_src=args.views,
+    size = None if args.size is None else parse_size(args.size)[::-1]  # (height, width)
+    common = dict(size=size, max_size=args.max_size, num_src=args.views,
                   min_baseline=args.min_baseline, num_depth=args.num_depth,
                   overwrite=args.overwrite, progress=not args.quiet)
     with flag_errors(FLAGS):

@@ -52,7 +52,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the demo; returns the exit status."""
     from cvptools.cli import flag_errors
-    from cvptools.commands.plan import parse_size
+    from cvptools.commands._common import parse_size
     from cvptools.pipeline.demo import DemoSettings, run_demo
 
     size = parse_size(args.size)

@@ -44,7 +44,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvptools.commands.plan import parse_size
+    from cvptools.commands._common import parse_size
 
     width, height = parse_size(args.size)
     if args.views < 2:

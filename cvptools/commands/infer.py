@@ -99,7 +99,7 @@ def size_from_args(args) -> tuple[int, int] | None:
     """``(height, width)`` from ``--size WxH`` (None when not given)."""
     if args.size is None:
         return None
-    from cvptools.commands.plan import parse_size
+    from cvptools.commands._common import parse_size
 
     w, h = parse_size(args.size)
     return h, w

@@ -7,6 +7,7 @@ import math
 
 import torch
 
+from cvptools.commands._common import parse_size
 from cvptools.geometry import (
     Camera,
     depth_interval_for_pixel_shift,
@@ -15,7 +16,7 @@ from cvptools.geometry import (
     pyramid_sizes,
 )
 
-__all__ = ["register", "run", "dtu_like_rig", "parse_size", "PLAN_FLAGS"]
+__all__ = ["register", "run", "dtu_like_rig", "PLAN_FLAGS"]
 
 #: Arguments of :func:`~cvptools.pipeline.plan.plan_scene` -> this command's flags.
 PLAN_FLAGS = {"num_views": "--views", "size": "--size", "levels": "--levels",
@@ -99,17 +100,6 @@ def register(subparsers) -> None:
                    help="angle between reference and source viewing directions, degrees "
                         "(default 10)")
     p.set_defaults(func=run)
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse ``WxH`` into ``(width, height)``; ValueError naming ``--size`` otherwise."""
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must look like 640x480 (WxH in pixels), got {text!r}") from None
-    if w < 1 or h < 1:
-        raise ValueError(f"--size must be positive, got {text!r}")
-    return w, h
 
 
 def _config(args):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cvptools.commands.plan import parse_size
+from cvptools.commands._common import parse_size
 
 __all__ = ["register", "run"]
 

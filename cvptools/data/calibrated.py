@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cvptools._atomic import atomic_path, atomic_write_text
+from cvptools._int_checks import check_int
 from cvptools.data.colmap import prepare_scene_dirs, view_selection_scores
 from cvptools.data.io import (
     DEFAULT_NUM_DEPTH,
@@ -314,8 +315,7 @@ def select_source_views(
     Raises:
         ValueError: bad arguments, or a view left without any source (naming it).
     """
-    if isinstance(num_src, bool) or not isinstance(num_src, (int, np.integer)) or num_src < 1:
-        raise ValueError(f"num_src must be an int >= 1, got {num_src!r}")
+    check_int(num_src, "num_src")
     if not (math.isfinite(min_baseline) and min_baseline >= 0):
         raise ValueError(f"min_baseline must be finite and >= 0, got {min_baseline}")
     C = np.asarray(centers, dtype=np.float64)
@@ -367,9 +367,7 @@ def resolve_size(height: int, width: int, size: tuple[int, int] | None = None,
             raise ValueError(f"size must be positive integers (height, width), got {size!r}")
         return h, w
     if max_size is not None:
-        if (isinstance(max_size, bool) or not isinstance(max_size, (int, np.integer))
-                or max_size < 1):
-            raise ValueError(f"max_size must be an int >= 1 (px), got {max_size!r}")
+        check_int(max_size, "max_size", unit="px")
         s = min(1.0, max_size / max(height, width))
         return max(1, round(height * s)), max(1, round(width * s))
     return int(height), int(width)
@@ -433,9 +431,7 @@ def write_calibrated_scene(
     from cvptools.data.scene import IMAGE_EXTENSIONS, MVSScene
     from cvptools.geometry.camera import Camera
 
-    if (isinstance(num_depth, bool) or not isinstance(num_depth, (int, np.integer))
-            or num_depth < 1):
-        raise ValueError(f"num_depth must be an int >= 1, got {num_depth!r}")
+    check_int(num_depth, "num_depth")
     ranges = np.asarray(depth_ranges, dtype=np.float64)
     if ranges.shape != (len(views), 2):
         raise ValueError(f"depth_ranges must be ({len(views)}, 2), got {ranges.shape}")

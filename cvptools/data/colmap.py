@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from cvptools._atomic import atomic_path, atomic_write_bytes, atomic_write_text, temp_path
+from cvptools._int_checks import check_int
 from cvptools.data.io import (
     DEFAULT_NUM_DEPTH,
     read_image,
@@ -824,11 +825,8 @@ def colmap_to_mvsnet(
 
     if link not in ("copy", "symlink"):
         raise ValueError(f"link must be 'copy' or 'symlink', got {link!r}")
-    if isinstance(num_src, bool) or not isinstance(num_src, (int, np.integer)) or num_src < 1:
-        raise ValueError(f"num_src must be an int >= 1, got {num_src!r}")
-    if (isinstance(num_depth, bool) or not isinstance(num_depth, (int, np.integer))
-            or num_depth < 1):
-        raise ValueError(f"num_depth must be an int >= 1, got {num_depth!r}")
+    check_int(num_src, "num_src")
+    check_int(num_depth, "num_depth")
     num_src, num_depth = int(num_src), int(num_depth)
     lo, hi = (float(p) for p in depth_percentiles)
     if not 0 <= lo < hi <= 100:

@@ -10,6 +10,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from cvptools._int_checks import check_int
 from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
@@ -158,9 +159,7 @@ class FastEngine(Engine):
 
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
-            v = getattr(self, field)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-                raise ValueError(f"{field} must be None or an int >= 1, got {v!r}")
+            check_int(getattr(self, field), field, optional=True)
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)

@@ -67,6 +67,7 @@ import torch
 import torch.nn.functional as F
 
 from cvptools._atomic import atomic_write_text, remove_stale_temps
+from cvptools._int_checks import check_int
 from cvptools.data.colmap import (
     ColmapCamera,
     ColmapImage,
@@ -264,8 +265,7 @@ def write_colmap_workspace(
             or not 0.0 <= float(min_confidence) <= 1.0):
         raise ValueError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
     for name, v in (("num_src", num_src), ("sparse_points", sparse_points)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        check_int(v, name)
     offset = _check_convention(pixel_convention)
     min_confidence, num_src, sparse_points = float(min_confidence), int(num_src), int(
         sparse_points)

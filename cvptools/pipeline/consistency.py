@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from cvptools._int_checks import check_int
 from cvptools._validation import check_shape, check_tensor
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.warping import warp_at_depth_map
@@ -51,11 +52,6 @@ REDUCTIONS = ("mean", "min")
 
 def _valid_depth(depth: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(depth) & (depth > 0)
-
-
-def _check_count(value: object, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
 def _check_unbatched_camera(cam: object, name: str, size: tuple[int, int]) -> Camera:
@@ -103,7 +99,7 @@ def consistent_view_count(
     _check_unbatched_camera(ref, "ref", tuple(depth.shape))
     if not (reproj_px > 0 and rel_depth > 0):
         raise ValueError(f"reproj_px and rel_depth must be > 0, got {reproj_px}, {rel_depth}")
-    _check_count(chunk, "chunk")
+    check_int(chunk, "chunk")
     for k, (cam, d) in enumerate(sources):
         check_tensor(d, f"sources[{k}] depth")
         check_shape(d, f"sources[{k}] depth", ("H", "W"))
@@ -141,7 +137,7 @@ def consistency_mask(
     Returns:
         The mask, on ``depth``'s device.
     """
-    _check_count(min_views, "min_views")
+    check_int(min_views, "min_views")
     return consistent_view_count(ref, depth, sources, reproj_px, rel_depth) >= min_views
 
 
@@ -259,7 +255,7 @@ def view_consistency(
     Returns:
         A :class:`ViewConsistency` (CPU float64 geometry).
     """
-    _check_count(num_src, "num_src")
+    check_int(num_src, "num_src")
     if view not in maps.pairs:
         raise ValueError(f"view {view} is not a view of {maps.root}")
     depth, cam = maps.depth_and_camera(view)
@@ -362,7 +358,7 @@ def scene_consistency(
     ts = [float(t) for t in conf_thresholds]
     if not ts or not all(0 <= t <= 1 for t in ts):
         raise ValueError(f"conf_thresholds must be values in [0, 1], got {conf_thresholds!r}")
-    _check_count(min_views, "min_views")
+    check_int(min_views, "min_views")
     views = maps.view_ids if view_ids is None else [int(v) for v in view_ids]
     totals = [[0, 0, 0, 0.0, 0] for _ in ts]
     report = ConsistencyReport(maps.name, settings={

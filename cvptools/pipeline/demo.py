@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cvptools._int_checks import check_int
 from cvptools.pipeline.evaluate import format_table, write_json
 from cvptools.pipeline.fuse import fusion_params
 from cvptools.pipeline.infer import (
@@ -42,12 +43,6 @@ __all__ = ["DEMO_SIZE", "DEMO_VIEWS", "DemoSettings", "run_demo", "render_cloud"
 DEMO_SIZE = (320, 256)
 #: Default number of demo views.
 DEMO_VIEWS = 12
-
-
-def _positive_int(value: object, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -82,14 +77,14 @@ class DemoSettings:
     def __post_init__(self) -> None:
         try:
             w, h = self.size
-            size = (_positive_int(w, "size", 1), _positive_int(h, "size", 1))
+            size = (check_int(w, "size", 1), check_int(h, "size", 1))
         except (TypeError, ValueError):
             raise ValueError(f"size must be (width, height) in px, each >= 1, "
                              f"got {self.size!r}") from None
         object.__setattr__(self, "size", size)
         for name in ("num_views", "views_per_ref"):
-            object.__setattr__(self, name, _positive_int(getattr(self, name), name, 2))
-        planes = _positive_int(self.planes, "planes", 2)
+            object.__setattr__(self, name, check_int(getattr(self, name), name, 2))
+        planes = check_int(self.planes, "planes", 2)
         if planes % 2:
             raise ValueError(f"planes must be an even int >= 2, got {planes}")
         object.__setattr__(self, "planes", planes)

@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from cvptools._atomic import atomic_write_text
+from cvptools._int_checks import check_int
 from cvptools.data.io import read_pfm
 from cvptools.data.ply import read_ply, write_ply
 from cvptools.data.scene import MVSScene
@@ -427,10 +428,7 @@ class CloudMetricSettings:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0 and finite, got {v}")
             object.__setattr__(self, name, float(v))
-        if (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
-                or self.seed < 0):
-            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "seed", check_int(self.seed, "seed", 0))
 
 
 @dataclass

@@ -47,6 +47,7 @@ import torch
 from torch import nn
 
 from cvptools._atomic import atomic_path
+from cvptools._int_checks import check_int
 from cvptools.geometry.camera import look_at
 from cvptools.models import CVPMVSNet
 
@@ -81,12 +82,6 @@ class _DepthGraph(nn.Module):
     def forward(self, images, intrinsics, extrinsics, depth_min, depth_max):
         out = self.net(images, intrinsics, extrinsics, depth_min, depth_max)
         return out.depth, out.confidence
-
-
-def _positive_int(value: object, name: str, least: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-        raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
-    return int(value)
 
 
 def _example_inputs(height: int, width: int, views: int) -> tuple[torch.Tensor, ...]:
@@ -187,10 +182,10 @@ def export_onnx(
     """
     if not isinstance(net, CVPMVSNet):
         raise ValueError(f"net must be a CVPMVSNet, got {type(net).__name__}")
-    height = _positive_int(height, "height")
-    width = _positive_int(width, "width")
-    views = _positive_int(views, "views", 2)
-    opset = _positive_int(opset, "opset", MIN_OPSET)
+    height = check_int(height, "height")
+    width = check_int(width, "width")
+    views = check_int(views, "views", 2)
+    opset = check_int(opset, "opset", MIN_OPSET)
     if net.config.precision == "bf16":
         raise ValueError(
             "precision='bf16' cannot be exported (bfloat16 autocast has no ONNX form); use "
@@ -300,7 +295,7 @@ def onnx_session(path: str | os.PathLike, threads: int | None = None):
     options = ort.SessionOptions()
     options.log_severity_level = 3  # errors only (not the constant-folding notes)
     if threads is not None:
-        options.intra_op_num_threads = _positive_int(threads, "threads")
+        options.intra_op_num_threads = check_int(threads, "threads")
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 

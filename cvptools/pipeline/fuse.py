@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from cvptools._atomic import remove_stale_temps
+from cvptools._int_checks import check_int
 from cvptools.data.io import read_cam_txt, read_image, read_pair_txt, read_pfm
 from cvptools.data.ply import PlyWriter
 from cvptools.data.scene import IMAGE_EXTENSIONS, image_file_size
@@ -409,9 +410,7 @@ class FuseSettings:
         if not (isinstance(self.dtype, torch.dtype) and self.dtype.is_floating_point):
             raise ValueError(f"dtype must be a floating-point torch.dtype, got {self.dtype!r}")
         for name in ("cache_size", "chunk"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+            check_int(getattr(self, name), name)
 
 
 def fuse_depth_maps(

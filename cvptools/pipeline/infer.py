@@ -80,6 +80,7 @@ import numpy as np
 import torch
 
 from cvptools._atomic import atomic_write_text, remove_stale_temps
+from cvptools._int_checks import check_int
 from cvptools.data.io import (
     read_cam_txt,
     read_pfm_header,
@@ -733,8 +734,7 @@ def _check_call(model: object, settings: object, rank: int, world_size: int) -> 
                         "are scene, out_root, model, settings)")
     if not isinstance(settings, InferSettings):
         raise TypeError(f"settings must be an InferSettings, got {type(settings).__name__}")
-    if isinstance(world_size, bool) or not isinstance(world_size, int) or world_size < 1:
-        raise ValueError(f"world_size must be an int >= 1, got {world_size!r}")
+    check_int(world_size, "world_size")
     if isinstance(rank, bool) or not isinstance(rank, int) or not 0 <= rank < world_size:
         raise ValueError(f"rank must be an int in [0, world_size={world_size}), got {rank!r}")
 

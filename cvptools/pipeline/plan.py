@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import torch
 
+from cvptools._int_checks import check_int
 from cvptools.data.scene import MVSScene
 from cvptools.geometry import Camera, depth_interval_for_pixel_shift, num_depth_planes
 from cvptools.models import CVPConfig, CVPMVSNet
@@ -104,8 +105,7 @@ def network_flops(
     """
     for name, v in (("height", height), ("width", width), ("num_views", num_views),
                     ("levels", levels)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        check_int(v, name)
     cfg = config if config is not None else CVPConfig()
     net = CVPMVSNet(cfg)
     channels = getattr(net.feature_net, "out_channels", cfg.feature_channels[-1])
@@ -224,11 +224,8 @@ def plan_scene(
         FileNotFoundError / ValueError: an unreadable scene, or an argument out of range
             (named).
     """
-    if isinstance(num_views, bool) or not isinstance(num_views, int) or num_views < 2:
-        raise ValueError(f"num_views must be an int >= 2, got {num_views!r}")
-    if isinstance(max_references, bool) or not isinstance(max_references, int) or (
-            max_references < 1):
-        raise ValueError(f"max_references must be an int >= 1, got {max_references!r}")
+    check_int(num_views, "num_views", 2)
+    check_int(max_references, "max_references")
     if not (isinstance(gflops, (int, float)) and math.isfinite(gflops) and gflops > 0):
         raise ValueError(f"gflops must be finite and > 0, got {gflops!r}")
     scene = scene if isinstance(scene, MVSScene) else MVSScene(scene)

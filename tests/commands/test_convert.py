@@ -119,10 +119,10 @@ def test_bad_inputs_give_one_line_and_status_2(tmp_path, capsys):
                     "tSR_par.txt:2:", "fx")
     _one_line_error(capsys, ["convert", "--from", "strecha", src, tmp_path / "o"],
                     "no *.camera file")
-    with pytest.raises(SystemExit) as exc:  # argparse: a malformed --size, status 2
-        main(["convert", "--from", "strecha", str(src), str(tmp_path / "o"), "--size", "20"])
-    assert exc.value.code == 2
-    assert "expected WxH" in capsys.readouterr().err
+    _one_line_error(capsys, ["convert", "--from", "strecha", src, tmp_path / "o",
+                             "--size", "20"], "--size must look like 640x480", "'20'")
+    _one_line_error(capsys, ["convert", "--from", "strecha", src, tmp_path / "o",
+                             "--size", "0x16"], "--size must be positive")
 
 
 def test_bad_input_in_a_subprocess_prints_no_traceback(tmp_path):
