@@ -164,7 +164,7 @@ def _threads(text: str) -> int | str:
     return value
 
 
-#: Subcommands whose per-view loop takes ``--threads auto``'s governor.
+#: Subcommands whose per-view loop takes ``--threads auto``'s governor (their default).
 GOVERNED_COMMANDS = ("infer", "reconstruct")
 
 
@@ -173,15 +173,17 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     :func:`main` applies it with :func:`cvptools.runtime.set_cpu_threads` before the command
     runs (``auto``: the cores available, and for :data:`GOVERNED_COMMANDS` a
     :class:`~cvptools.runtime.ThreadGovernor` in ``args.thread_governor`` that adapts the
-    count between views). Every subcommand gets it from :func:`build_parser`."""
+    count between views). Without the option, :data:`GOVERNED_COMMANDS` run ``auto`` unless
+    ``OMP_NUM_THREADS`` fixes the count; the others use the cores available. Every subcommand
+    gets it from :func:`build_parser`."""
     from cvptools.runtime import available_cores
 
     parser.add_argument(
         "--threads", type=_threads, default=None, metavar="N",
-        help=f"CPU threads for the computation (default: the cores available to this "
-             f"process, {available_cores()} here); 'auto' for infer and reconstruct: start "
-             f"there and use one thread less while other processes hold the cores (measured "
-             f"per view, tried again every 8 views)",
+        help=f"CPU threads for the computation: N, or 'auto' (the cores available to this "
+             f"process, {available_cores()} here; infer and reconstruct start there and use "
+             f"one thread less while other processes hold the cores, measured per view and "
+             f"tried again every 8 views). Default: auto, or OMP_NUM_THREADS where it is set",
     )
 
 
@@ -196,11 +198,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     tune_cpu_allocator()  # fewer page faults, bounded resident memory (see runtime)
     threads = getattr(args, "threads", None)
+    if threads is None and not os.environ.get("OMP_NUM_THREADS"):
+        threads = "auto"  # on a quiet machine the governor keeps every core
     count = set_cpu_threads(None if threads == "auto" else threads)
+    governor = None
     if threads == "auto" and args.command in GOVERNED_COMMANDS:
         from cvptools.runtime import ThreadGovernor
 
-        args.thread_governor = ThreadGovernor(max_threads=count)
+        governor = args.thread_governor = ThreadGovernor(max_threads=count)
     try:
         return int(args.func(args) or 0)
     except (CLIError, ValueError, OSError) as exc:
@@ -209,6 +214,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"cvptools {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:  # a caller of main() in its own process gets the count main() set
+        if governor is not None and governor.threads != count:
+            set_cpu_threads(count)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -160,17 +160,54 @@ def test_cpu_wait_times_see_waiting_beside_busy_processes():
     assert _wait_share({mine: before[mine]}, {mine: after[mine]}) > 0.3
 
 
-@pytest.mark.parametrize("command, governed", [("infer", True), ("plan", False)])
-def test_cli_threads_auto(command, governed):
-    """``--threads auto``: the cores available, and a governor for the per-view commands."""
+@pytest.mark.parametrize("command, flags, omp, governed, threads", [
+    ("infer", ["--threads", "auto"], None, True, None),
+    ("infer", [], None, True, None),  # the default of the per-view commands
+    ("reconstruct", [], None, True, None),
+    ("infer", [], "1", False, 1),  # OMP_NUM_THREADS fixes the count
+    ("infer", ["--threads", "1"], None, False, 1),
+    ("plan", ["--threads", "auto"], None, False, None),
+    ("plan", [], None, False, None),
+])
+def test_cli_threads(command, flags, omp, governed, threads):
+    """``--threads auto`` (the default where ``OMP_NUM_THREADS`` is unset): the cores
+    available, and a governor for the per-view commands."""
+    argv = ([command, "x", "--out", "y"] if command in ("infer", "reconstruct")
+            else [command]) + flags
     code = (f"import torch, cvptools.cli as c; c.COMMANDS = ({command!r},); "
             f"import cvptools.commands.{command} as m; "
             "m.run = lambda a: print('threads', torch.get_num_threads(), "
             "type(getattr(a, 'thread_governor', None)).__name__) or 0; "
-            f"raise SystemExit(c.main([{command!r}, 'x', '--out', 'y', '--threads', 'auto'] "
-            f"if {command!r} == 'infer' else [{command!r}, '--threads', 'auto']))")
+            f"raise SystemExit(c.main({argv!r}))")
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    if omp is not None:
+        env["OMP_NUM_THREADS"] = omp
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     want = "ThreadGovernor" if governed else "NoneType"
-    assert f"threads {available_cores()} {want}" in r.stdout
+    assert f"threads {threads or available_cores()} {want}" in r.stdout
+
+
+def test_cli_restores_the_count_the_governor_changed(monkeypatch):
+    """A caller of ``main()`` in its own process is left with the count ``main()`` set, not
+    with the governor's last one."""
+    import cvptools.cli as cli
+    import cvptools.commands.infer as infer_command
+
+    if available_cores() < 2:
+        pytest.skip("one core: the governor cannot drop a thread")
+    seen = []
+
+    def run(args):
+        args.thread_governor.threads = set_cpu_threads(1)  # as a drop under contention does
+        seen.append(torch.get_num_threads())
+        return 0
+
+    monkeypatch.setattr(infer_command, "run", run)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    before = torch.get_num_threads()
+    try:
+        assert cli.main(["infer", "x", "--out", "y"]) == 0
+        assert seen == [1] and torch.get_num_threads() == available_cores()
+    finally:
+        torch.set_num_threads(before)
