@@ -49,15 +49,16 @@ def main() -> None:
     p.add_argument("--norm-stats", default=None, choices=("running", "volume"),
                    help="CVPConfig.norm_stats (default: the checkpoint's)")
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
-    p.add_argument("--ref-view", type=int, default=0, help="reference view id in the rig")
+    p.add_argument("--ref-view", type=int, default=4,
+                   help="reference view id in the rig (default 4, the stored tables' choice)")
     p.add_argument("--edge-band", type=int, default=4,
                    help="half-width (px) of the band around GT depth discontinuities")
     p.add_argument("--edge-jump", type=float, default=10.0,
                    help="GT depth range (mm) within a band window that counts as a discontinuity")
-    p.add_argument("--json", default=str(RESULTS),
-                   help="where the per-scene and pooled table goes (default: "
-                        "benchmarks/results_heldout_640x480.json, the one current file of this "
-                        "benchmark; '-': not written)")
+    p.add_argument("--json", default=None,
+                   help=f"where the per-scene and pooled table goes (default or '-': not "
+                        f"written; {RESULTS.name} holds the bundled weights' table with "
+                        f"entries that one run does not write)")
     p.add_argument("--engine", default=None, choices=("auto", "plain", "fast"),
                    help="CVPConfig.engine (default: the checkpoint's)")
     p.add_argument("--allocator", default="tuned", choices=("tuned", "default"),
