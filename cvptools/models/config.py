@@ -72,8 +72,9 @@ class CVPConfig:
             are in ``cvptools/weights/README.md``.
         propagation_passes: with ``"select"``, passes of the same selection run at each
             refined level on that level's own depth estimate (factor 1, radius 2), each moving
-            a blurred boundary up to 2 px towards the better match (3). The level's output
-            depth is the propagated one; its confidence is that of the soft-argmax. 0: none.
+            a blurred boundary up to 2 px towards the better match (1, the bundled weights'
+            choice on the validation split). The level's output depth is the propagated one;
+            its confidence is that of the soft-argmax. 0: none.
         selection_views: with ``"select"``, how many source views (the first, i.e. the
             best-ranked of the view selection) score the candidates (4, >= 1). With up to
             that many sources every source is used; beyond it the selection's memory stays
@@ -98,7 +99,7 @@ class CVPConfig:
     precision: str = "auto"
     norm_stats: str = "running"
     upsampling: str = "bicubic"
-    propagation_passes: int = 3
+    propagation_passes: int = 1
     selection_views: int = 4
     legacy: LegacyOptions | None = None
     engine: str = "auto"
