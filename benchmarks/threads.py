@@ -10,13 +10,12 @@ the quiet time of the first setting (what the machine gives without competition)
 
 Example::
 
-    python benchmarks/threads.py --size 320x256 --views 12 --threads 2,1,auto --busy 0,1
+    python benchmarks/threads.py --size 320x256 --scene-views 12 --threads 2,1,auto --busy 0,1
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import re
@@ -28,20 +27,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@contextlib.contextmanager
-def busy_processes(n: int):
-    """``n`` processes spinning a core each while the block runs."""
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
-    try:
-        if procs:
-            time.sleep(0.5)
-        yield
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from forward import busy_processes  # noqa: E402  (the competing load forward.py measures with)
 
 
 def cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -119,8 +106,10 @@ def main(argv=None) -> int:
         ref = f"{med[(t, worst)] / quiet_best:.2f}x" if quiet_best else "-"
         print(f"| {t} | " + " | ".join(cells) + f" | {own} | {ref} |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"cpu": describe_cpu(), "args": vars(args),
-                                               "runs": runs}, indent=2) + "\n")
+        from cvptools._atomic import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps({"cpu": describe_cpu(), "args": vars(args),
+                                                 "runs": runs}, indent=2) + "\n")
     return 0
 
 

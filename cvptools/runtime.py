@@ -203,7 +203,8 @@ class ThreadGovernor:
     last unit at the previous count (after a drop that did not help, no drop is tried for
     ``probe_every`` units). Each change calls
     :func:`set_cpu_threads`, which is process-wide: the library uses a governor only where
-    the caller hands one over (``cvptools infer --threads auto``).
+    the caller hands one over (``cvptools infer`` and ``reconstruct``, whose ``--threads``
+    default is ``auto``).
 
     Args:
         max_threads: the most threads (default: :func:`available_cores`), >= 1.

@@ -825,9 +825,7 @@ def colmap_to_mvsnet(
 
     if link not in ("copy", "symlink"):
         raise ValueError(f"link must be 'copy' or 'symlink', got {link!r}")
-    check_int(num_src, "num_src")
-    check_int(num_depth, "num_depth")
-    num_src, num_depth = int(num_src), int(num_depth)
+    num_src, num_depth = check_int(num_src, "num_src"), check_int(num_depth, "num_depth")
     lo, hi = (float(p) for p in depth_percentiles)
     if not 0 <= lo < hi <= 100:
         raise ValueError(f"depth_percentiles must satisfy 0 <= low < high <= 100, got "

@@ -264,11 +264,10 @@ def write_colmap_workspace(
     if (isinstance(min_confidence, bool) or not isinstance(min_confidence, numbers.Real)
             or not 0.0 <= float(min_confidence) <= 1.0):
         raise ValueError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
-    for name, v in (("num_src", num_src), ("sparse_points", sparse_points)):
-        check_int(v, name)
+    num_src, sparse_points = check_int(num_src, "num_src"), check_int(sparse_points,
+                                                                      "sparse_points")
     offset = _check_convention(pixel_convention)
-    min_confidence, num_src, sparse_points = float(min_confidence), int(num_src), int(
-        sparse_points)
+    min_confidence = float(min_confidence)
     result_dir, out = Path(result_dir), Path(out_dir)
     maps = DepthMapSet(result_dir, cache_size=max(4, num_src + 1))
     _check_out(out, overwrite)
