@@ -132,6 +132,46 @@ def epipolar_lines(pixels: torch.Tensor, ref: CameraLike, src: CameraLike) -> to
     return compute_correspond_epilines(pixels.to(F.dtype), F)
 
 
+class _Planes(NamedTuple):
+    """:class:`EpipolarGeometry` as separate ``(B, H, W)`` components (``b*`` ``(B, 1, 1)``),
+    with the two shift-independent terms of :func:`depth_at_source_pixel`'s closed form."""
+
+    px: torch.Tensor
+    py: torch.Tensor
+    ex: torch.Tensor
+    ey: torch.Tensor
+    valid: torch.Tensor
+    ax: torch.Tensor
+    ay: torch.Tensor
+    az: torch.Tensor
+    bx: torch.Tensor
+    by: torch.Tensor
+    bz: torch.Tensor
+
+
+def _geometry_planes(depth: torch.Tensor, ref: Camera, src: Camera) -> tuple[_Planes, tuple]:
+    """The math of :func:`epipolar_geometry` on separate components (elementwise arithmetic
+    on ``(B, H, W, k)`` tensors runs strided; on ``(B, H, W)`` planes it runs contiguous).
+    Returns the planes and the ``(rays, offset)`` of :func:`reference_rays`."""
+    a, b = reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
+    ax, ay, az = a.movedim(-1, 0).contiguous().unbind(0)
+    bx, by, bz = b[:, :, None, None].unbind(1)
+    good_depth = torch.isfinite(depth) & (depth > 0)
+    # Scalar fill values (here and below): no image-sized constant in an exported graph.
+    d = torch.where(good_depth, depth, 1.0)
+    pixels, front = project_rays(d.unsqueeze(1), a, b)
+    px, py = pixels[:, 0].movedim(-1, 0).contiguous().unbind(0)
+    # d/dd of the projection is (a_xy b_z - b_xy a_z) / z^2: its sign is that of the numerator.
+    tx, ty = ax * bz - bx * az, ay * bz - by * az
+    norm = (tx * tx + ty * ty).sqrt()  # not torch.hypot: the ONNX exporter has none
+    # Over every pixel; an explicit dim: the ONNX exporter has no full-tensor amax.
+    scale = norm.flatten().amax(0).clamp_min(torch.finfo(depth.dtype).tiny)
+    line_ok = norm > 1e-12 * scale
+    inv = torch.where(line_ok, norm, 1.0).reciprocal()
+    valid = good_depth & front[:, 0] & line_ok
+    return _Planes(px, py, tx * inv, ty * inv, valid, ax, ay, az, bx, by, bz), (a, b)
+
+
 def epipolar_geometry(
     depth: torch.Tensor, ref: CameraLike, src: CameraLike
 ) -> EpipolarGeometry:
@@ -157,22 +197,33 @@ def epipolar_geometry(
     # Closed form on the rays of reference_rays, not kornia's unproject/project + epilines: the
     # residual range runs it per view and level, and the tangent needs no F (pinned to kornia
     # in the tests).
-    a, b = reference_rays(ref, src, depth.dtype)  # (B, H, W, 3), (B, 3)
-    bb = b[:, None, None, :]
-    good_depth = torch.isfinite(depth) & (depth > 0)
-    # Scalar fill values (here and below): no image-sized constant in an exported graph.
-    d = torch.where(good_depth, depth, 1.0)
-    pixels, front = project_rays(d.unsqueeze(1), a, b)
-    pixels, front = pixels[:, 0], front[:, 0]
-    # d/dd of the projection is (a_xy b_z - b_xy a_z) / z^2: its sign is that of the numerator.
-    tangent = a[..., :2] * bb[..., 2:] - bb[..., :2] * a[..., 2:]
-    norm = tangent.norm(dim=-1)
-    # Over every pixel; an explicit dim: the ONNX exporter has no full-tensor amax.
-    scale = norm.flatten().amax(0).clamp_min(torch.finfo(depth.dtype).tiny)
-    line_ok = norm > 1e-12 * scale
-    direction = tangent / torch.where(line_ok, norm, 1.0).unsqueeze(-1)
-    valid = good_depth & front & line_ok
-    return EpipolarGeometry(pixels, direction, valid, a, b)
+    g, (a, b) = _geometry_planes(depth, ref, src)
+    return EpipolarGeometry(
+        torch.stack((g.px, g.py), -1), torch.stack((g.ex, g.ey), -1), g.valid, a, b
+    )
+
+
+def _depths_at_shifts(
+    g: _Planes, shifts: Sequence[float | torch.Tensor]
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`depth_at_source_pixel` for each of ``shifts`` on the planes of one geometry.
+
+    With ``q = p + s e`` and ``|e| = 1`` the closed form's numerator is
+    ``(p b_z - b_xy) . e + s b_z`` and its denominator ``(a_xy - p a_z) . e - s a_z``: the dot
+    products are shared by every shift.
+    """
+    num0 = (g.px * g.bz - g.bx) * g.ex + (g.py * g.bz - g.by) * g.ey
+    den0 = (g.ax - g.px * g.az) * g.ex + (g.ay - g.py * g.az) * g.ey
+    tol = torch.finfo(den0.dtype).eps * ((g.ax * g.ax + g.ay * g.ay).sqrt() + 1)
+    out = []
+    for s in shifts:
+        den = den0 - s * g.az
+        den_ok = den.abs() > tol
+        d = (num0 + s * g.bz) / torch.where(den_ok, den, 1.0)
+        z_src = d * g.az + g.bz
+        valid = g.valid & den_ok & torch.isfinite(d) & (d > 0) & (z_src > DEPTH_EPS)
+        out.append((torch.where(valid, d, float("nan")), valid))
+    return out
 
 
 def depth_at_source_pixel(
@@ -192,19 +243,12 @@ def depth_at_source_pixel(
     """
     # The two-ray intersection in closed form instead of kornia's triangulate_points (a
     # per-pixel SVD/eigh): this is the per-forward inner step. Pinned to it in the tests.
-    e = geometry.direction
-    q = geometry.pixels + shift * e if not torch.is_tensor(shift) else (
-        geometry.pixels + shift.unsqueeze(-1) * e
-    )
-    a = geometry.ray
-    b = geometry.offset[:, None, None, :]
-    num = ((q * b[..., 2:] - b[..., :2]) * e).sum(-1)
-    den = ((a[..., :2] - q * a[..., 2:]) * e).sum(-1)
-    den_ok = den.abs() > torch.finfo(den.dtype).eps * (a[..., :2].norm(dim=-1) + 1)
-    d = num / torch.where(den_ok, den, 1.0)
-    z_src = d * a[..., 2] + b[..., 2]
-    valid = geometry.valid & den_ok & torch.isfinite(d) & (d > 0) & (z_src > DEPTH_EPS)
-    return torch.where(valid, d, float("nan")), valid
+    px, py = geometry.pixels.unbind(-1)
+    ex, ey = geometry.direction.unbind(-1)
+    ax, ay, az = geometry.ray.unbind(-1)
+    bx, by, bz = geometry.offset[:, :, None, None].unbind(1)
+    g = _Planes(px, py, ex, ey, geometry.valid, ax, ay, az, bx, by, bz)
+    return _depths_at_shifts(g, [shift])[0]
 
 
 class SearchRange(NamedTuple):
@@ -285,10 +329,10 @@ def residual_search_range(
         raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
     views = _as_views(srcs)
     lowers, uppers, valids = [], [], []
+    r = float(pixel_radius)
     for src in views:
-        geo = epipolar_geometry(depth, ref, src)
-        lo, ok_lo = depth_at_source_pixel(geo, -float(pixel_radius))
-        hi, ok_hi = depth_at_source_pixel(geo, float(pixel_radius))
+        g, _ = _geometry_planes(depth, ref, src)
+        (lo, ok_lo), (hi, ok_hi) = _depths_at_shifts(g, [-r, r])
         lowers.append(lo)
         uppers.append(hi)
         valids.append(ok_lo & ok_hi)

@@ -18,6 +18,17 @@ from cvptools.data.io import read_pfm, write_pfm
 #: Seed of the test scenes (in :data:`cvptools.data.synthetic.TEST_SEEDS`).
 TEST_SEED = 20000
 
+#: The pipeline's plausibility warning, which a random network's depths rightly trigger.
+IMPLAUSIBLE = "ignore:.*the depth range may not bracket the scene:RuntimeWarning"
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """Silence :data:`IMPLAUSIBLE` in the tests that run :func:`random_checkpoint` (the
+    plausibility tests record warnings themselves, with their own filters)."""
+    for item in items:
+        if "random_checkpoint" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.filterwarnings(IMPLAUSIBLE))
+
 
 @pytest.fixture(scope="session")
 def scene8(tmp_path_factory) -> Path:
