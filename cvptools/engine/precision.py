@@ -130,6 +130,6 @@ def resolve_precision(name: str, device: torch.device | str) -> str:
             f"precision='bf16' on {torch.device(device)}: {reason}, so bfloat16 is emulated "
             f"there ({EMULATED_BF16_SLOWDOWN} slower than float32 measured for bare "
             f"convolutions on such a CPU); precision='auto' or 'fp32' runs float32",
-            RuntimeWarning, stacklevel=3,
+            RuntimeWarning, stacklevel=2,
         )
     return "bf16"

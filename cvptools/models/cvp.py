@@ -153,7 +153,9 @@ class CVPMVSNet(nn.Module):
 
     # ------------------------------------------------------------------ helpers
     def _autocast(self, device: torch.device, low_precision: bool = True):
-        if low_precision and resolve_precision(self.config.precision, device) == "bf16":
+        """bfloat16 autocast where ``low_precision`` (the forward resolved the config's
+        precision to bf16 for this level), else none."""
+        if low_precision:
             return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
@@ -321,6 +323,9 @@ class CVPMVSNet(nn.Module):
                 :data:`RANGE_EDGE_SHARE` of a sample's coarsest-level probability mass sits on
                 the first and last plane (``depth_min`` / ``depth_max`` do not bracket the
                 scene). Training data brings its own ranges, so training mode skips it.
+            RuntimeWarning: ``precision="bf16"`` on a device without native bfloat16
+                (:func:`~cvptools.engine.resolve_precision`), from one line of this method, so
+                once per process under Python's default warning filters.
         """
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
@@ -338,11 +343,13 @@ class CVPMVSNet(nn.Module):
         cams = Camera(intrinsics.to(geo_dtype), extrinsics.to(geo_dtype), H, W)
         pyramid = image_pyramid(images.to(_work_dtype(images)), levels)
         grad = torch.is_grad_enabled()
+        # Resolved once per forward: one call site for its emulated-bf16 warning.
+        bf16 = resolve_precision(cfg.precision, images.device) == "bf16"
         fp32_levels = min(BF16_FLOAT32_LEVELS, levels - 1)  # only matters for bf16
         per_level: dict[int, tuple] = {}
         depth = None
         for level in range(levels - 1, -1, -1):
-            lp = level < levels - fp32_levels
+            lp = bf16 and level < levels - fp32_levels
             cams_l = level_cameras(cams, level, opts.intrinsics_scaling)
             ref_l, srcs_l = cams_l.view(0), cams_l[:, 1:]
             x = pyramid.pop()  # this level's images; the coarser ones are not kept

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from cvp_scenes import calibrate, plane_sample
@@ -146,6 +148,23 @@ def test_bf16_runs_and_stays_close_to_fp32(levels):
     # of the finest hypothesis spacing for 2 / 3 levels; a median of 0 would mean no bf16.
     assert 1e-3 < float(rel.median()) < 0.1
     assert float(rel.quantile(0.9)) < 0.3
+
+
+def test_emulated_bf16_warns_once_per_forward(monkeypatch):
+    from cvptools.engine import precision as P
+
+    monkeypatch.setattr(P, "cpu_flags", lambda: frozenset({"avx2"}))  # no native bf16
+    s = plane_sample(views=3, height=32, width=40)
+    net = calibrate(CVPMVSNet(CVPConfig(levels=3, coarse_planes=8)), _args(s))
+    bf = CVPMVSNet(CVPConfig(levels=3, coarse_planes=8, precision="bf16")).eval()
+    bf.load_state_dict(net.state_dict())
+    with warnings.catch_warnings(record=True) as caught, torch.no_grad():
+        warnings.simplefilter("always")
+        bf(*_args(s))
+    slow = [w for w in caught if "emulated" in str(w.message)]
+    # Two bf16 levels, each with features and a regulariser: still one warning.
+    assert len(slow) == 1 and slow[0].category is RuntimeWarning
+    assert slow[0].filename.endswith("cvp.py")
 
 
 def test_config_round_trip_and_validation():
