@@ -133,8 +133,8 @@ def epipolar_lines(pixels: torch.Tensor, ref: CameraLike, src: CameraLike) -> to
 
 
 class _Planes(NamedTuple):
-    """:class:`EpipolarGeometry` as separate ``(B, H, W)`` components (``b*`` ``(B, 1, 1)``),
-    with the two shift-independent terms of :func:`depth_at_source_pixel`'s closed form."""
+    """:class:`EpipolarGeometry` as separate ``(B, H, W)`` components: projection ``p*``,
+    unit direction ``e*``, validity, ray ``a*``; the offset ``b*`` ``(B, 1, 1)``."""
 
     px: torch.Tensor
     py: torch.Tensor
