@@ -99,13 +99,15 @@ def native_bfloat16(device: torch.device | str) -> tuple[bool, str]:
     return True, ""
 
 
-def resolve_precision(name: str, device: torch.device | str) -> str:
+def resolve_precision(name: str, device: torch.device | str, warn: bool = True) -> str:
     """``"fp32"`` or ``"bf16"`` for a precision name on ``device``.
 
     Args:
         name: ``"auto"`` (bf16 where :func:`native_bfloat16`, else fp32), ``"fp32"`` or
             ``"bf16"``.
         device: where the computation runs.
+        warn: warn about emulated bfloat16 (below); False for a caller that only reports
+            the precision (the computation that follows warns itself).
 
     Returns:
         The precision to compute in.
@@ -125,7 +127,7 @@ def resolve_precision(name: str, device: torch.device | str) -> str:
     native, reason = native_bfloat16(device)
     if name == "auto":
         return "bf16" if native else "fp32"
-    if not native:
+    if not native and warn:
         warnings.warn(
             f"precision='bf16' on {torch.device(device)}: {reason}, so bfloat16 is emulated "
             f"there ({EMULATED_BF16_SLOWDOWN} slower than float32 measured for bare "

@@ -177,7 +177,7 @@ def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
         if device.type == "cpu" else str(device)
     if device.type == "cuda" and torch.cuda.is_available():
         where += f" ({torch.cuda.get_device_name(device)})"
-    precision = resolve_precision(model.config.precision, device)
+    precision = resolve_precision(model.config.precision, device, warn=False)  # the forward warns
     engine = resolve_engine(model.config.engine, device).name
     return f"{where}, {precision}, {engine} engine, norm_stats={model.config.norm_stats}"
 

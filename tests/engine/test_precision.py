@@ -73,3 +73,30 @@ def test_cpu_flags_read_proc_cpuinfo():
     if line is None:
         pytest.skip("/proc/cpuinfo lists no flags")
     assert P.cpu_flags() == frozenset(line.split(":", 1)[1].split())
+
+
+def test_resolving_without_warning(monkeypatch):
+    monkeypatch.setattr(P, "cpu_flags", lambda: frozenset({"avx2"}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert P.resolve_precision("bf16", "cpu", warn=False) == "bf16"
+        assert P.resolve_precision("auto", "cpu", warn=False) == "fp32"
+
+
+def test_describe_execution_names_what_runs_and_leaves_the_warning_to_the_forward(
+        monkeypatch):
+    from cvptools.engine import resolve_engine
+    from cvptools.models import CVPMVSNet
+    from cvptools.pipeline.infer import describe_execution
+
+    monkeypatch.setattr(P, "cpu_flags", lambda: frozenset({"avx2"}))  # no native bf16
+    net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, precision="bf16"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        line = describe_execution(net, "cpu")
+    engine = resolve_engine(net.config.engine, torch.device("cpu")).name
+    assert line.startswith(f"cpu ({P.describe_cpu()}), {torch.get_num_threads()} threads, ")
+    assert "bf16 emulated" in line
+    assert line.endswith(f", bf16, {engine} engine, norm_stats={net.config.norm_stats}")
+    fp32 = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, precision="auto"))
+    assert f", fp32, {engine} engine," in describe_execution(fp32, "cpu")
