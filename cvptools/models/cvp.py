@@ -152,7 +152,7 @@ class CVPMVSNet(nn.Module):
         return self.config.legacy or PAPER
 
     # ------------------------------------------------------------------ helpers
-    def _autocast(self, device: torch.device, low_precision: bool = True):
+    def _autocast(self, device: torch.device, low_precision: bool):
         """bfloat16 autocast where ``low_precision`` (the forward resolved the config's
         precision to bf16 for this level), else none."""
         if low_precision:
@@ -174,7 +174,7 @@ class CVPMVSNet(nn.Module):
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(
-        self, engine: Engine, cost: torch.Tensor, low_precision: bool = True, step: int = 0
+        self, engine: Engine, cost: torch.Tensor, low_precision: bool, step: int = 0
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume of pyramid step ``step`` (0 = coarsest).
         In eval mode, with ``norm_stats="volume"`` every BatchNorm uses each sample's own
