@@ -446,12 +446,16 @@ class Camera:
 
     def pixel_grid(self) -> torch.Tensor:
         """Integer pixel centres ``(H, W, 2)`` as ``(u, v)``."""
+        return self._meshgrid(self.height, self.width)
+
+    def pixel_axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The coordinates of :meth:`pixel_grid` along each axis: ``u`` ``(W,)`` (the grid's
+        columns) and ``v`` ``(H,)`` (its rows), without the ``(H, W, 2)`` grid."""
+        return self._meshgrid(1, self.width)[0, :, 0], self._meshgrid(self.height, 1)[:, 0, 1]
+
+    def _meshgrid(self, height: int, width: int) -> torch.Tensor:
         return create_meshgrid(
-            self.height,
-            self.width,
-            normalized_coordinates=False,
-            device=self.device,
-            dtype=self.dtype,
+            height, width, normalized_coordinates=False, device=self.device, dtype=self.dtype
         )[0]
 
     def unproject(self, depth: torch.Tensor) -> torch.Tensor:

@@ -199,18 +199,17 @@ def reference_rays(
     A, b = relative_projection(ref, src)
     dtype = A.dtype if dtype is None else dtype
     A, b = A.to(dtype), b.to(dtype)
-    grid = ref.pixel_grid().to(dtype)  # (H, W, 2)
     if pixels is None:
         # A (u, v, 1) over the grid as one broadcast multiply-add: a matmul with an inner
         # dimension of 3 runs far below the memory speed.
-        u, v = grid[0, :, 0], grid[:, 0, 1]
+        u, v = (t.to(dtype) for t in ref.pixel_axes())
         cols = A.transpose(1, 2)[:, None, None]  # (B, 1, 1, 3, 3): cols[..., j, :] = A[:, :, j]
         rays = torch.addcmul(
             cols[..., 2, :] + cols[..., 1, :] * v[None, :, None, None],
             cols[..., 0, :], u[None, None, :, None],
         )
     else:
-        grid = convert_points_to_homogeneous(grid)
+        grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
         rays = torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels])
     if normalized:
         N = pixel_to_grid(src.height, src.width, dtype, A.device)

@@ -240,6 +240,16 @@ def test_pixel_grid_integer_centres(make_rig):
     assert grid[2, 3].tolist() == [3, 2]  # (u, v) order
 
 
+def test_pixel_axes_are_the_grid_along_each_axis(make_rig):
+    cams, _ = make_rig(8, views=1, height=5, width=7)
+    u, v = cams.pixel_axes()
+    assert u.tolist() == list(range(7)) and v.tolist() == list(range(5))
+    grid = cams.pixel_grid()
+    assert torch.equal(grid[..., 0], u.expand(5, 7))
+    assert torch.equal(grid[..., 1], v[:, None].expand(5, 7))
+    assert u.dtype == grid.dtype and u.device == grid.device
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_centers_are_where_the_camera_is(make_rig, dtype):
     cams, _ = make_rig(9, views=3, batch=2, dtype=dtype)
