@@ -264,8 +264,8 @@ def write_colmap_workspace(
     if (isinstance(min_confidence, bool) or not isinstance(min_confidence, numbers.Real)
             or not 0.0 <= float(min_confidence) <= 1.0):
         raise ValueError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
-    num_src, sparse_points = check_int(num_src, "num_src"), check_int(sparse_points,
-                                                                      "sparse_points")
+    num_src = check_int(num_src, "num_src")
+    sparse_points = check_int(sparse_points, "sparse_points")
     offset = _check_convention(pixel_convention)
     min_confidence = float(min_confidence)
     result_dir, out = Path(result_dir), Path(out_dir)
