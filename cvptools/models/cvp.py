@@ -114,6 +114,11 @@ class CVPMVSNet(nn.Module):
     the ``config.selection_views`` sources the selecting upsampling scores are kept for the
     level), so peak memory does not grow with the number of views.
 
+    In training mode the regulariser's BatchNorm normalises with each batch's statistics
+    (updating the running averages, as released) unless :attr:`train_level_stats` is True:
+    then with the calibrated per-level statistics of ``norm_stats="level"``, fixed, so
+    fine-tuning fits the weights to the statistics the fast inference path folds.
+
     Input sizes: ``H`` and ``W`` must be divisible by ``2^levels`` (every level halves, and
     the 3D CNN's stride-2 stage needs an even coarsest size). Other sizes are refused with a
     message naming the nearest valid crop; the network never pads silently.
@@ -123,6 +128,10 @@ class CVPMVSNet(nn.Module):
         >>> out = net(images, intrinsics, extrinsics, depth_min, depth_max)
         >>> out.depth.shape   # (B, H, W)
     """
+
+    #: Training mode: normalise the regulariser with the fixed per-level statistics
+    #: (``level_stats``, which must be calibrated) instead of each batch's (class docstring).
+    train_level_stats: bool = False
 
     def __init__(
         self,
@@ -178,8 +187,12 @@ class CVPMVSNet(nn.Module):
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume of pyramid step ``step`` (0 = coarsest).
         In eval mode, with ``norm_stats="volume"`` every BatchNorm uses each sample's own
-        statistics, with ``"level"`` the calibrated ones of that step."""
-        norm = self.config.norm_stats if not self.training else "running"
+        statistics, with ``"level"`` the calibrated ones of that step; in training mode the
+        batch's, or the step's calibrated ones where :attr:`train_level_stats`."""
+        if self.training:
+            norm = "level" if self.train_level_stats else "running"
+        else:
+            norm = self.config.norm_stats
         stats = self.level_stats.level(step) if norm == "level" else None
         with self._autocast(cost.device, low_precision):
             logits = engine.regularize(self.regularizer, cost, volume_stats=norm == "volume",
@@ -330,10 +343,11 @@ class CVPMVSNet(nn.Module):
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
         levels = self.check_size(H, W)
-        if self.config.norm_stats == "level" and not self.training and (
-                self.level_stats is None or self.level_stats.levels == 0):
+        uses_level = self.train_level_stats if self.training else self.config.norm_stats == "level"
+        if uses_level and (self.level_stats is None or self.level_stats.levels == 0):
             raise ValueError(
-                "norm_stats='level' needs calibrated statistics (net.level_stats is empty): "
+                "per-level statistics (norm_stats='level', or train_level_stats in training) "
+                "need calibration (net.level_stats is empty): "
                 "run cvptools.models.calibrate_level_stats(net, samples) or use "
                 "norm_stats='volume'"
             )

@@ -24,6 +24,7 @@ __all__ = [
     "DATASETS",
     "TRAIN_PRECISIONS",
     "VAL_NORM_STATS",
+    "TRAIN_NORM_STATS",
     "DEVICES",
     "add_config_arguments",
     "config_from_args",
@@ -39,7 +40,9 @@ DATASETS = ("dtu", "mvsnet", "synthetic", "planes")
 #: with a gradient scaler); ``fp64`` (exactness checks).
 TRAIN_PRECISIONS = ("fp32", "bf16", "amp", "fp64")
 #: Accepted values of :attr:`TrainConfig.val_norm_stats`.
-VAL_NORM_STATS = ("running", "volume")
+VAL_NORM_STATS = ("running", "volume", "level")
+#: Accepted values of :attr:`TrainConfig.train_norm_stats`.
+TRAIN_NORM_STATS = ("batch", "level")
 #: ``auto`` = CUDA when available, else CPU.
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -143,9 +146,16 @@ class TrainConfig:
         val_norm_stats: BatchNorm statistics of the network in eval mode, i.e. of validation
             (and so of ``best.pt``'s choice) and of the exported ``model.pt``: ``"running"``
             (running averages, as released) or ``"volume"`` (each cost volume's own, see
-            :attr:`cvptools.models.CVPConfig.norm_stats`). Training steps are unaffected.
-            (``"level"`` statistics are calibrated after training, on the trained weights:
-            :func:`cvptools.models.calibrate_level_stats`.)
+            :attr:`cvptools.models.CVPConfig.norm_stats`), or ``"level"`` (the fixed per-level
+            statistics; only with ``train_norm_stats="level"``, which trains with them).
+            Training steps are unaffected. (After a ``"batch"`` run, per-level statistics are
+            calibrated on the trained weights: :func:`cvptools.models.calibrate_level_stats`.)
+        train_norm_stats: BatchNorm statistics of the regulariser in training steps:
+            ``"batch"`` (each batch's, as released) or ``"level"`` (the per-level statistics
+            ``init_weights`` was calibrated with, kept fixed, so the weights are fine-tuned to
+            the statistics the fast inference path folds into its convolutions;
+            :attr:`cvptools.models.CVPMVSNet.train_level_stats`). ``"level"`` needs
+            ``init_weights`` with calibrated statistics.
         init_weights: fresh runs only: start from these network weights instead of a random
             initialisation (fine-tuning): a file written by :meth:`CVPMVSNet.save` (e.g. a
             run's ``model.pt``), a training checkpoint, or ``"bundled"`` for the package's
@@ -189,6 +199,7 @@ class TrainConfig:
     max_val_samples: int = 0
     thresholds: tuple[float, ...] = field(default=(1.0, 2.0, 4.0))
     val_norm_stats: str = "running"
+    train_norm_stats: str = "batch"
     init_weights: str = ""
 
     def __post_init__(self) -> None:
@@ -211,6 +222,15 @@ class TrainConfig:
         need(self.device in DEVICES, f"device must be one of {DEVICES}, got {self.device!r}")
         need(self.val_norm_stats in VAL_NORM_STATS,
              f"val_norm_stats must be one of {VAL_NORM_STATS}, got {self.val_norm_stats!r}")
+        need(self.train_norm_stats in TRAIN_NORM_STATS,
+             f"train_norm_stats must be one of {TRAIN_NORM_STATS}, "
+             f"got {self.train_norm_stats!r}")
+        need(self.val_norm_stats != "level" or self.train_norm_stats == "level",
+             "val_norm_stats='level' needs train_norm_stats='level' (statistics calibrated "
+             "for other weights would not fit the trained ones)")
+        need(self.train_norm_stats != "level" or bool(self.init_weights),
+             "train_norm_stats='level' needs init_weights: weights with calibrated per-level "
+             "statistics")
         need(self.dtu_light in ("random", "all") + tuple(str(i) for i in range(7)),
              f"dtu_light must be 'random', 'all' or 0..6, got {self.dtu_light!r}")
         for name in ("height", "width", "levels", "num_views", "batch_size", "accumulate",
@@ -339,8 +359,11 @@ _HELP = {
                     "or 'bundled' for the package's synthetic-scene weights) instead of a "
                     "random initialisation",
     "val_norm_stats": "BatchNorm statistics of validation and of model.pt: running (running "
-                      "averages, as released) or volume (each cost volume's own; default "
-                      "running)",
+                      "averages, as released), volume (each cost volume's own) or level (the "
+                      "fixed per-level ones; with --train-norm-stats level; default running)",
+    "train_norm_stats": "BatchNorm statistics of the 3D regulariser in training steps: batch "
+                        "(each batch's, default) or level (the per-level statistics of "
+                        "--init-weights, fixed: fine-tunes weights for the fast path)",
 }
 
 
@@ -403,6 +426,10 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             kw["choices"] = TRAIN_PRECISIONS
         if f.name == "device":
             kw["choices"] = DEVICES
+        if f.name == "val_norm_stats":
+            kw["choices"] = VAL_NORM_STATS
+        if f.name == "train_norm_stats":
+            kw["choices"] = TRAIN_NORM_STATS
         parser.add_argument(flag, **kw)
 
 

@@ -104,6 +104,7 @@ def build_model(cfg: TrainConfig) -> TrainNet:
         net = TrainNet(cfg.model_config())
     if cfg.precision == "amp":
         net.amp_dtype = torch.float16
+    net.train_level_stats = cfg.train_norm_stats == "level"
     return net
 
 
@@ -349,14 +350,19 @@ class Trainer(GracefulStop):
         src = CVPMVSNet.load(path)  # FileNotFoundError / ValueError naming the file
         try:
             self.net.load_state_dict(src.state_dict())
-            if self.net.level_stats is not None:  # calibrated for the old weights only
-                self.net.level_stats.clear()
         except RuntimeError:
             raise ValueError(
                 f"init_weights {path}: its network (feature channels "
                 f"{list(src.config.feature_channels)}) does not match this run's "
                 f"({list(self.net.config.feature_channels)})"
             ) from None
+        stats = self.net.level_stats
+        if self.cfg.train_norm_stats == "level":  # the statistics the run trains with
+            if stats is None or stats.levels == 0:
+                raise ValueError(f"init_weights {path}: train_norm_stats='level' needs weights "
+                                 "with calibrated per-level statistics, and these have none")
+        elif stats is not None:  # calibrated for the old weights only
+            stats.clear()
 
     # ------------------------------------------------------------------ checkpoints
     def _save(self, name: str, val_done: bool) -> None:

@@ -143,6 +143,41 @@ def test_uncalibrated_level_mode_is_a_clear_error(net, scene):
     level(*_args(scene))
 
 
+def test_train_level_stats_trains_with_the_fixed_statistics_inference_folds(net, scene):
+    """With train_level_stats a training-mode forward normalises the regulariser with the
+    calibrated per-level statistics: its logits equal those of inference with
+    norm_stats="level" (the feature network has no BatchNorm), the running averages stay,
+    and the loss reaches the regulariser's convolutions. Without it, training normalises
+    with the batch's statistics, which differ."""
+    # Statistics of this very scene would equal the batch's: shift them.
+    stats = calibrate_level_stats(net, [_args(scene)])
+    net.level_stats.set_levels([{n: (m - 0.2 * v.sqrt(), v * 2.0) for n, (m, v) in t.items()}
+                                for t in stats])
+    running = {k: v.clone() for k, v in net.regularizer.state_dict().items() if "running" in k}
+    level = net.with_config(norm_stats="level", engine="plain")
+    with torch.no_grad():
+        want = level.eval()(*_args(scene))
+    level.train()
+    level.train_level_stats = True
+    got = level(*_args(scene))
+    for la, lb in zip(want.logits, got.logits):  # float32 rounding of two code paths
+        torch.testing.assert_close(lb, la, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got.depth, want.depth, rtol=1e-5, atol=1e-5)
+    sum(d.sum() for d in got.depths).backward()  # as the training loss reads them
+    assert level.regularizer.conv0[0].weight.grad.abs().sum() > 0
+    for k, v in level.regularizer.state_dict().items():
+        if "running" in k:
+            assert torch.equal(v, running[k]), k
+    level.train_level_stats = False
+    with torch.no_grad():
+        batch = level(*_args(scene))
+    assert (batch.logits[0] - want.logits[0]).abs().max() > 1e-2
+    empty = CVPMVSNet(CVPConfig(**CFG)).train()
+    empty.train_level_stats = True
+    with pytest.raises(ValueError, match="train_level_stats"):
+        empty(*_args(scene))
+
+
 def test_levels_beyond_the_calibrated_ones_use_the_last(net):
     table = LevelNormStats(net.regularizer)
     mk = [{n: (torch.full((c,), float(i)), torch.ones(c)) for n, c in table.block_channels}

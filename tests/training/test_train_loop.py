@@ -215,6 +215,38 @@ def test_init_weights_fine_tunes_from_a_saved_network(tmp_path):
         missing._setup()
 
 
+def test_train_norm_stats_level_fine_tunes_with_the_bundled_fixed_statistics(tmp_path):
+    """train_norm_stats="level" keeps the init weights' per-level statistics and trains with
+    them: they and the regulariser's running averages stay bit-identical while the weights
+    move, validation uses them, and model.pt ships them with norm_stats="level"."""
+    bundled = CVPMVSNet.pretrained()
+    cfg = tiny_cfg(init_weights="bundled", train_norm_stats="level", val_norm_stats="level",
+                   max_steps_per_epoch=2, lr=1e-4)
+    tr = Trainer(cfg, tmp_path, progress=False, quiet=True)
+    tr.fit()
+    before, after = bundled.state_dict(), tr.net.state_dict()
+    changed = differing(before, after)
+    assert "regularizer.conv0.0.weight" in changed
+    assert not [k for k in changed if "running" in k or k.startswith("level_stats.")]
+    out = CVPMVSNet.load(tmp_path / "model.pt")
+    assert out.config.norm_stats == "level" and out.level_stats.levels == 4
+    torch.testing.assert_close(out.level_stats.mean, bundled.level_stats.mean, rtol=0, atol=0)
+    val = rows(tmp_path, "val")[-1]
+    assert tr.validate()["mae"] == pytest.approx(float(val["mae"]), rel=1e-6)
+    with pytest.raises(ValueError, match="val_norm_stats='level' needs train_norm_stats"):
+        tiny_cfg(val_norm_stats="level")
+    with pytest.raises(ValueError, match="train_norm_stats='level' needs init_weights"):
+        tiny_cfg(train_norm_stats="level")
+    with pytest.raises(ValueError, match="train_norm_stats must be one of"):
+        tiny_cfg(train_norm_stats="running")
+    plain = tmp_path / "plain.pt"
+    CVPMVSNet(bundled.config).save(plain)  # no calibrated statistics
+    uncalibrated = Trainer(tiny_cfg(init_weights=str(plain), train_norm_stats="level"),
+                           tmp_path / "u", progress=False, quiet=True)
+    with pytest.raises(ValueError, match="plain.pt.*calibrated per-level statistics"):
+        uncalibrated._setup()
+
+
 def test_bf16_training_steps_have_finite_gradients(tmp_path):
     """The trainer's bf16 steps: none skipped, finite weights. (The 160x128 shapes whose
     oneDNN bf16 weight gradient is broken are tested against float64 in
