@@ -160,7 +160,8 @@ class TrainConfig:
             initialisation (fine-tuning): a file written by :meth:`CVPMVSNet.save` (e.g. a
             run's ``model.pt``), a training checkpoint, or ``"bundled"`` for the package's
             synthetic-scene weights. The architecture must match; optimiser, schedule and
-            data order start fresh. Empty = random initialisation.
+            data order start fresh; the file's per-level BatchNorm statistics are kept with
+            ``train_norm_stats="level"`` and dropped otherwise. Empty = random initialisation.
     """
 
     dataset: str = "synthetic"
