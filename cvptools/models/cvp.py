@@ -161,6 +161,15 @@ class CVPMVSNet(nn.Module):
         return self.config.legacy or PAPER
 
     # ------------------------------------------------------------------ helpers
+    def _norm_rule(self) -> str:
+        """The regulariser's BatchNorm statistics in the current mode: ``"running"`` (eval
+        mode: the running averages; training mode: each batch's), ``"volume"`` or
+        ``"level"`` (:attr:`CVPConfig.norm_stats` in eval mode, :attr:`train_level_stats`
+        in training mode)."""
+        if self.training:
+            return "level" if self.train_level_stats else "running"
+        return self.config.norm_stats
+
     def _autocast(self, device: torch.device, low_precision: bool):
         """bfloat16 autocast where ``low_precision`` (the forward resolved the config's
         precision to bf16 for this level), else none."""
@@ -189,10 +198,7 @@ class CVPMVSNet(nn.Module):
         In eval mode, with ``norm_stats="volume"`` every BatchNorm uses each sample's own
         statistics, with ``"level"`` the calibrated ones of that step; in training mode the
         batch's, or the step's calibrated ones where :attr:`train_level_stats`."""
-        if self.training:
-            norm = "level" if self.train_level_stats else "running"
-        else:
-            norm = self.config.norm_stats
+        norm = self._norm_rule()
         stats = self.level_stats.level(step) if norm == "level" else None
         with self._autocast(cost.device, low_precision):
             logits = engine.regularize(self.regularizer, cost, volume_stats=norm == "volume",
@@ -343,8 +349,8 @@ class CVPMVSNet(nn.Module):
         self.validate_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         B, V, _, H, W = images.shape
         levels = self.check_size(H, W)
-        uses_level = self.train_level_stats if self.training else self.config.norm_stats == "level"
-        if uses_level and (self.level_stats is None or self.level_stats.levels == 0):
+        if self._norm_rule() == "level" and (
+                self.level_stats is None or self.level_stats.levels == 0):
             raise ValueError(
                 "per-level statistics (norm_stats='level', or train_level_stats in training) "
                 "need calibration (net.level_stats is empty): "
@@ -520,7 +526,8 @@ class CVPMVSNet(nn.Module):
 
     def with_config(self, **overrides) -> CVPMVSNet:
         """A new network of the same class with :class:`CVPConfig` fields replaced and the
-        same weights (copied), in the same train / eval mode; ``self`` is left unchanged.
+        same weights (copied), in the same train / eval mode and with the same
+        :attr:`train_level_stats`; ``self`` is left unchanged.
 
         Raises:
             ValueError: an unknown field or an invalid value (see :class:`CVPConfig`).
@@ -531,6 +538,7 @@ class CVPMVSNet(nn.Module):
             raise ValueError(f"unknown CVPConfig fields: {unknown}")
         net = type(self)(dataclasses.replace(self.config, **overrides))
         net.load_state_dict(self.state_dict(), strict=True)
+        net.train_level_stats = self.train_level_stats
         return net.train(self.training)
 
     @classmethod

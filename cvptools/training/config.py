@@ -368,6 +368,11 @@ _HELP = {
 }
 
 
+#: The fields whose command-line flags accept only these values.
+_CHOICES = {"dataset": DATASETS, "precision": TRAIN_PRECISIONS, "device": DEVICES,
+            "val_norm_stats": VAL_NORM_STATS, "train_norm_stats": TRAIN_NORM_STATS}
+
+
 def _csv(kind):
     def parse(text: str):
         try:
@@ -421,16 +426,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             kw.update(type=float, metavar="X")
         else:
             kw.update(type=str, metavar="TEXT")
-        if f.name == "dataset":
-            kw["choices"] = DATASETS
-        if f.name == "precision":
-            kw["choices"] = TRAIN_PRECISIONS
-        if f.name == "device":
-            kw["choices"] = DEVICES
-        if f.name == "val_norm_stats":
-            kw["choices"] = VAL_NORM_STATS
-        if f.name == "train_norm_stats":
-            kw["choices"] = TRAIN_NORM_STATS
+        if f.name in _CHOICES:
+            kw["choices"] = _CHOICES[f.name]
         parser.add_argument(flag, **kw)
 
 

@@ -159,6 +159,7 @@ def test_train_level_stats_trains_with_the_fixed_statistics_inference_folds(net,
         want = level.eval()(*_args(scene))
     level.train()
     level.train_level_stats = True
+    assert level.with_config(engine="auto").train_level_stats  # carried over
     got = level(*_args(scene))
     for la, lb in zip(want.logits, got.logits):  # float32 rounding of two code paths
         torch.testing.assert_close(lb, la, rtol=1e-4, atol=1e-4)
