@@ -46,8 +46,10 @@ def main() -> None:
                    help="CVPConfig.upsampling (default: the checkpoint's)")
     p.add_argument("--selection-views", type=int, default=None,
                    help="CVPConfig.selection_views (default: the checkpoint's)")
-    p.add_argument("--norm-stats", default=None, choices=("running", "volume"),
+    p.add_argument("--norm-stats", default=None, choices=("running", "volume", "level"),
                    help="CVPConfig.norm_stats (default: the checkpoint's)")
+    p.add_argument("--propagation-passes", type=int, default=None,
+                   help="CVPConfig.propagation_passes (default: the checkpoint's)")
     p.add_argument("--rig-views", type=int, default=10, help="cameras rendered per scene")
     p.add_argument("--ref-view", type=int, default=4,
                    help="reference view id in the rig (default 4, the stored tables' choice)")
@@ -81,6 +83,8 @@ def main() -> None:
         overrides["norm_stats"] = args.norm_stats
     if args.selection_views is not None:
         overrides["selection_views"] = args.selection_views
+    if args.propagation_passes is not None:
+        overrides["propagation_passes"] = args.propagation_passes
     if args.engine:
         overrides["engine"] = args.engine
     seeds = SPLIT_SEEDS[args.split]

@@ -93,3 +93,33 @@ def test_against_released_takes_the_median_of_same_round_ratios():
     assert met and measured == "2.40x"  # 2.4x meets both the AVX2 (1.5x) and AVX-512 (2x) bar
     assert forward.against_released(ours, equiv[:2]) is None  # rounds must pair up
     assert forward.against_released([{**ours[0], "case": "640x480/3"}], equiv[:1]) is None
+
+
+def test_compare_heldout_pools_by_pixels_and_bootstraps_the_error_ratio(tmp_path, capsys):
+    """benchmarks/compare_heldout.py: pooled MAE and share are pixel-weighted, and with B's
+    errors twice A's on every scene every bootstrap draw gives A / B = 0.5."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import compare_heldout
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    import json
+
+    rows = [{"seed": 1, "abs_error_sum": 10.0, "valid_pixels": 10, "within_2": 1.0},
+            {"seed": 2, "abs_error_sum": 30.0, "valid_pixels": 5, "within_2": 0.4}]
+    mae, within = compare_heldout.pooled(rows)
+    assert mae == 40.0 / 15 and within == (10 + 2) / 15
+    doubled = [dict(r, abs_error_sum=2 * r["abs_error_sum"]) for r in rows]
+    doubled.append({"seed": 3, "abs_error_sum": 1.0, "valid_pixels": 1, "within_2": 1.0})
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"scenes": rows}))
+    b.write_text(json.dumps({"scenes": doubled}))  # seed 3 is B's only: not compared
+    argv = sys.argv
+    sys.argv = ["compare_heldout.py", str(a), str(b), "--draws", "50"]
+    try:
+        compare_heldout.main()
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr().out
+    assert "  2   2.667" in out and " 0.5000" in out
+    assert "2.5% 0.5000, median 0.5000, 97.5% 0.5000; share above 1.02: 0.0000" in out
