@@ -9,8 +9,10 @@ An engine decides how to execute it:
   BatchNorm folded into the convs, the banded one-output head, the regulariser streamed in
   chunks of rows (:mod:`~cvptools.engine.rowstream`, :mod:`~cvptools.engine.regularizer`),
   the feature network in spatial tiles (:mod:`~cvptools.engine.tiling`,
-  :mod:`~cvptools.engine.features`). It runs the plain module whenever autograd is
-  recording, the module is in training mode or is not of the expected structure;
+  :mod:`~cvptools.engine.features`), the tiles shared out to single-threaded workers
+  (:mod:`~cvptools.engine.workers`, :attr:`FastEngine.workers`). It runs the plain module
+  whenever autograd is recording, the module is in training mode or is not of the expected
+  structure;
 - ``"auto"``: ``"fast"`` on CPU when the oneDNN probe passes, ``"plain"`` elsewhere.
 
 :mod:`~cvptools.engine.precision` chooses the arithmetic per device (``precision="auto"``:
@@ -31,6 +33,7 @@ Example:
 from cvptools.engine.engines import ENGINES, Engine, FastEngine, PlainEngine, resolve_engine
 from cvptools.engine.fastconv import OneDNNProbe, probe_onednn
 from cvptools.engine.precision import describe_cpu, native_bfloat16, resolve_precision
+from cvptools.engine.workers import SingleThreadWorkers, resolve_workers, worker_support
 
 __all__ = [
     "ENGINES",
@@ -38,9 +41,12 @@ __all__ = [
     "FastEngine",
     "OneDNNProbe",
     "PlainEngine",
+    "SingleThreadWorkers",
     "describe_cpu",
     "native_bfloat16",
     "probe_onednn",
     "resolve_engine",
     "resolve_precision",
+    "resolve_workers",
+    "worker_support",
 ]

@@ -14,6 +14,7 @@ from cvptools._int_checks import check_int
 from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
+from cvptools.engine.workers import SingleThreadWorkers, resolve_workers
 from cvptools.layers.regularization import BatchNormStats, per_sample_batch_stats
 from cvptools.runtime import release_free_heap
 
@@ -143,6 +144,17 @@ class FastEngine(Engine):
             is a small share of the work.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
+        workers: single-threaded workers that share out the feature network's tiles
+            (:mod:`~cvptools.engine.workers`): ``"auto"`` (as many as the calling thread's
+            ``torch.get_num_threads()`` where the OpenMP runtime allows it, else none), None
+            or 0 (the tiles one after another, each conv on torch's threads) or an int >= 2.
+            Each worker takes the next tile when free, so a core shared with another
+            process slows the features by its lost share, where OpenMP's even split of every
+            conv waits for it; on a quiet machine the workers are as fast or faster (no
+            barrier per conv). Two tiles are in flight at once, so the feature working
+            memory doubles (about 32 MiB more at the default tile size). An int on a
+            machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
+            raises when the features run.
         release_heap: before each cost volume and each source view streamed into it, give
             the C heap's free pages back to the system
             (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held
@@ -155,11 +167,16 @@ class FastEngine(Engine):
     chunk_bytes: int | None = 16 << 20
     channels_last: bool = True
     release_heap: bool = True
+    workers: int | str | None = "auto"
     name: ClassVar[str] = "fast"
 
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             check_int(getattr(self, field), field, optional=True)
+        w = self.workers
+        if not (w is None or w == "auto" or (isinstance(w, int) and not isinstance(w, bool)
+                                            and (w == 0 or w >= 2))):
+            raise ValueError(f"workers must be 'auto', None, 0 or an int >= 2, got {w!r}")
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)
@@ -178,7 +195,13 @@ class FastEngine(Engine):
         if not feat.can_run_fast(feature_net):
             return _plain_features(feature_net, images, memory_format)
         tile = self.beside_volume_tile_pixels if beside_volume else self.tile_pixels
-        return feat.fast_features(feature_net, images, memory_format, tile, self.channels_last)
+        n = resolve_workers(self.workers)
+        if not n:
+            return feat.fast_features(feature_net, images, memory_format, tile,
+                                      self.channels_last)
+        with SingleThreadWorkers(n) as workers:
+            return feat.fast_features(feature_net, images, memory_format, tile,
+                                      self.channels_last, workers)
 
     def regularize(
         self,

@@ -3,7 +3,8 @@
 Each conv fused with its LeakyReLU (:func:`~cvptools.engine.fastconv.conv`) in
 ``channels_last`` layout, at most ``tile_pixels`` pixels per conv call: images one after
 another, large images in spatial tiles with a halo of one pixel per conv, which reproduces
-the untiled result exactly (:mod:`cvptools.engine.tiling`).
+the untiled result exactly (:mod:`cvptools.engine.tiling`). The tiles may run on
+single-threaded workers (:mod:`cvptools.engine.workers`), each taking the next tile when free.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from torch import nn
 from cvptools._validation import check_shape
 from cvptools.engine import fastconv as fc
 from cvptools.engine import tiling
+from cvptools.engine.workers import SingleThreadWorkers
 from cvptools.layers.pyramid import FeatureNet
 
 __all__ = ["can_run_fast", "fast_features"]
@@ -44,6 +46,7 @@ def fast_features(
     memory_format: torch.memory_format = torch.contiguous_format,
     tile_pixels: int | None = 2**16,
     channels_last: bool = True,
+    workers: SingleThreadWorkers | None = None,
 ) -> torch.Tensor:
     """Features of ``net`` (:func:`can_run_fast`) on ``images``.
 
@@ -54,6 +57,10 @@ def fast_features(
         tile_pixels: most pixels per conv call (a tile's window including its halo); None
             runs the whole batch at once.
         channels_last: compute in ``channels_last`` layout.
+        workers: run the tiles (or, for images that fit ``tile_pixels`` whole, groups of
+            images) on these single-threaded workers, each tile in whichever is free; None
+            runs them one after another in the calling thread on torch's threads. The
+            result is the same.
 
     Returns:
         ``(N, F, H, W)`` in ``memory_format``, in the autocast dtype (else ``images``').
@@ -75,21 +82,31 @@ def fast_features(
             x = fc.conv(x, w, b, act="leaky_relu", slope=slope)
         return x
 
-    if tile_pixels is None or N * H * W <= tile_pixels:
+    if workers is None and (tile_pixels is None or N * H * W <= tile_pixels):
         return run(images).contiguous(memory_format=memory_format)
     out = torch.empty(N, params[-1][0].shape[0], H, W, dtype=dtype, device=images.device,
                       memory_format=memory_format)
     halo = len(params)  # one pixel per 3x3 conv
-    tile = tiling.plan_tiles(H, W, 1, tile_pixels, halo)
+    budget = N * H * W if tile_pixels is None else tile_pixels
+    tile = tiling.plan_tiles(H, W, 1, budget, halo)
     if tile is None:  # whole images, as many per call as fit
-        step = max(1, tile_pixels // (H * W))
-        for n in range(0, N, step):
-            out[n:n + step] = run(images[n:n + step])
-        return out
-    for n in range(N):
-        for y0, y1, ys, ye in tiling.windows(H, tile[0], halo):
-            for x0, x1, xs, xe in tiling.windows(W, tile[1], halo):
-                f = run(images[n:n + 1, :, y0:y1, x0:x1])
-                out[n:n + 1, :, ys:ye, xs:xe] = f[..., ys - y0:ye - y0, xs - x0:xe - x0]
-                del f
+        step = max(1, budget // (H * W))
+        if workers is not None:  # at least one group per worker
+            step = min(step, -(-N // workers.n))
+        pieces = [(n, n + step, 0, H, 0, H, 0, W, 0, W) for n in range(0, N, step)]
+    else:
+        pieces = [(n, n + 1, *ty, *tx) for n in range(N)
+                  for ty in tiling.windows(H, tile[0], halo)
+                  for tx in tiling.windows(W, tile[1], halo)]
+
+    def piece(p: tuple[int, ...]) -> None:
+        n0, n1, y0, y1, ys, ye, x0, x1, xs, xe = p
+        f = run(images[n0:n1, :, y0:y1, x0:x1])
+        out[n0:n1, :, ys:ye, xs:xe] = f[..., ys - y0:ye - y0, xs - x0:xe - x0]
+
+    if workers is None:
+        for p in pieces:
+            piece(p)
+    else:
+        workers.map(piece, pieces)
     return out

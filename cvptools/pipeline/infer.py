@@ -167,10 +167,13 @@ def distributed_env() -> tuple[int, int, int]:
 def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
     """One line saying how ``model`` runs on ``device``: the device (for a CPU its model,
     torch's CPU capability and whether bfloat16 is native), the threads, the precision and
-    the engine ``model.config`` resolve to there, e.g. ``"cpu (AMD EPYC 7B13, torch CPU
-    capability AVX2, bf16 emulated), 2 threads, fp32, fast engine"``."""
-    from cvptools.engine import resolve_engine
+    the engine ``model.config`` resolve to there (for the fast engine, with its feature
+    workers, :attr:`~cvptools.engine.FastEngine.workers`), e.g. ``"cpu (AMD EPYC 7B13, torch
+    CPU capability AVX2, bf16 emulated), 2 threads, fp32, fast engine with 2 feature
+    workers, norm_stats=level"``."""
+    from cvptools.engine import FastEngine, resolve_engine
     from cvptools.engine.precision import describe_cpu, resolve_precision
+    from cvptools.engine.workers import resolve_workers, worker_support
 
     device = torch.device(device)
     where = f"cpu ({describe_cpu()}), {torch.get_num_threads()} threads" \
@@ -178,8 +181,14 @@ def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
     if device.type == "cuda" and torch.cuda.is_available():
         where += f" ({torch.cuda.get_device_name(device)})"
     precision = resolve_precision(model.config.precision, device, warn=False)  # the forward warns
-    engine = resolve_engine(model.config.engine, device).name
-    return f"{where}, {precision}, {engine} engine, norm_stats={model.config.norm_stats}"
+    engine = resolve_engine(model.config.engine, device)
+    how = f"{engine.name} engine"
+    if isinstance(engine, FastEngine):
+        n = resolve_workers(engine.workers)
+        supported, why = worker_support()
+        how += f" with {n} feature workers" if n else \
+            " without feature workers" + ("" if supported else f" ({why})")
+    return f"{where}, {precision}, {how}, norm_stats={model.config.norm_stats}"
 
 
 def resolve_device(name: str | torch.device | None = "auto", local_rank: int = 0) -> torch.device:

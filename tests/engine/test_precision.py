@@ -95,8 +95,17 @@ def test_describe_execution_names_what_runs_and_leaves_the_warning_to_the_forwar
         warnings.simplefilter("error")
         line = describe_execution(net, "cpu")
     engine = resolve_engine(net.config.engine, torch.device("cpu")).name
+    if engine == "fast":  # the feature workers it runs with (FastEngine.workers)
+        from cvptools.engine.workers import resolve_workers, worker_support
+
+        n = resolve_workers("auto")
+        engine += f" engine with {n} feature workers" if n else " engine without feature workers"
+        if not worker_support()[0]:
+            engine += f" ({worker_support()[1]})"
+    else:
+        engine += " engine"
     assert line.startswith(f"cpu ({P.describe_cpu()}), {torch.get_num_threads()} threads, ")
     assert "bf16 emulated" in line
-    assert line.endswith(f", bf16, {engine} engine, norm_stats={net.config.norm_stats}")
+    assert line.endswith(f", bf16, {engine}, norm_stats={net.config.norm_stats}")
     fp32 = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, precision="auto"))
-    assert f", fp32, {engine} engine," in describe_execution(fp32, "cpu")
+    assert f", fp32, {engine}," in describe_execution(fp32, "cpu")
