@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import contextlib
 import warnings
 from dataclasses import dataclass
 from typing import ClassVar
@@ -72,6 +73,12 @@ class Engine(abc.ABC):
         volume) and before each source view's features made beside it; an engine may release
         memory here. Does nothing by default."""
         return None
+
+    def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
+        """A context giving the :class:`~cvptools.engine.workers.SingleThreadWorkers` that
+        independent blocks of the model's work (the cost volume's rows) may run on, or None
+        to run them in the calling thread. None by default."""
+        return contextlib.nullcontext(None)
 
 
 def _plain_features(
@@ -144,14 +151,15 @@ class FastEngine(Engine):
             is a small share of the work.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
-        workers: single-threaded workers that share out the feature network's tiles
-            (:mod:`~cvptools.engine.workers`): ``"auto"`` (as many as the calling thread's
+        workers: single-threaded workers that share out the feature network's tiles and
+            the cost volume's blocks of rows (:mod:`~cvptools.engine.workers`,
+            :meth:`worker_pool`): ``"auto"`` (as many as the calling thread's
             ``torch.get_num_threads()`` where the OpenMP runtime allows it, else none), None
             or 0 (the tiles one after another, each conv on torch's threads) or an int >= 2.
-            Each worker takes the next tile when free, so a core shared with another
-            process slows the features by its lost share, where OpenMP's even split of every
-            conv waits for it; on a quiet machine the workers are as fast or faster (no
-            barrier per conv). Two tiles are in flight at once, so the feature working
+            Each worker takes the next piece when free, so a core shared with another
+            process slows that work by its lost share, where OpenMP's even split of every
+            operator waits for it; on a quiet machine the workers are as fast or faster (no
+            barrier per operator). Two tiles are in flight at once, so the feature working
             memory doubles (about 32 MiB more at the default tile size). An int on a
             machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
             raises when the features run.
@@ -185,6 +193,10 @@ class FastEngine(Engine):
         if self.release_heap:
             release_free_heap()
 
+    def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
+        n = resolve_workers(self.workers)
+        return SingleThreadWorkers(n) if n else contextlib.nullcontext(None)
+
     def features(
         self,
         feature_net: nn.Module,
@@ -195,11 +207,7 @@ class FastEngine(Engine):
         if not feat.can_run_fast(feature_net):
             return _plain_features(feature_net, images, memory_format)
         tile = self.beside_volume_tile_pixels if beside_volume else self.tile_pixels
-        n = resolve_workers(self.workers)
-        if not n:
-            return feat.fast_features(feature_net, images, memory_format, tile,
-                                      self.channels_last)
-        with SingleThreadWorkers(n) as workers:
+        with self.worker_pool() as workers:
             return feat.fast_features(feature_net, images, memory_format, tile,
                                       self.channels_last, workers)
 

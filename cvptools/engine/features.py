@@ -88,7 +88,7 @@ def fast_features(
                       memory_format=memory_format)
     halo = len(params)  # one pixel per 3x3 conv
     budget = N * H * W if tile_pixels is None else tile_pixels
-    tile = tiling.plan_tiles(H, W, 1, budget, halo)
+    tile = None if N * H * W <= budget else tiling.plan_tiles(H, W, 1, budget, halo)
     if tile is None:  # whole images, as many per call as fit
         step = max(1, budget // (H * W))
         if workers is not None:  # at least one group per worker

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+import functools
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -83,6 +84,7 @@ def variance_cost_volume(
     srcs: Camera,
     depth_hypotheses: torch.Tensor,
     options: VarianceOptions | None = None,
+    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
 ) -> torch.Tensor:
     """The paper's variance cost over the reference and ``N`` source views.
 
@@ -114,6 +116,12 @@ def variance_cost_volume(
         srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
         options: :class:`VarianceOptions` (default: the paper's variance).
+        run_blocks: how one source view's blocks of rows run: ``run_blocks(fn, starts)``
+            must call ``fn(r0)`` once for every first row ``r0`` in ``starts`` and return
+            when all have ended, in any order or at once (each block writes its own rows of
+            the sums), e.g. :meth:`cvptools.engine.SingleThreadWorkers.map`. None runs them
+            one after another in the calling thread. The views stay in order, so the volume
+            is the same.
 
     Returns:
         The cost volume ``(B, C, M, H, W)``.
@@ -147,6 +155,56 @@ def variance_cost_volume(
     count = None
     if inplace and not opts.count_all_views:
         count = torch.empty(B, 1, M, H, W, dtype=dtype, device=dev)
+
+    def block(r0: int, feat: torch.Tensor, rays: torch.Tensor, offset: torch.Tensor,
+              first: bool, last: bool) -> None:
+        """Accumulate one source view into the block of rows from ``r0``."""
+        nonlocal total, squares, count
+        r1 = min(H, r0 + rows)
+        warped, valid = sample_along_rays(
+            feat, rays[:, r0:r1], offset, d_all[:, :, r0:r1],
+            align_corners=not opts.released_sampling,
+            zero_outside=not opts.count_all_views,
+        )
+        seen = None if opts.count_all_views else valid.unsqueeze(1).to(dtype)
+        t, q, c = (None if a is None else a[:, :, :, r0:r1] for a in (total, squares, count))
+        if first:  # the reference is counted once, with the first view
+            rf = ref_features[:, :, None, r0:r1]
+            rsq = rf * rf
+            # The released code squares the reference in place before summing.
+            base = rsq if opts.squared_reference_mean else rf
+            if inplace:
+                torch.add(warped, base, out=t)
+                torch.addcmul(rsq, warped, warped, out=q)
+                if c is not None:
+                    torch.add(seen, 1, out=c)
+            else:
+                t, q = warped + base, torch.addcmul(rsq, warped, warped)
+                c = None if seen is None else seen + 1
+                total, squares, count = t, q, c
+            if last:
+                mean, n = t, c
+        elif not last:
+            t.add_(warped)
+            q.addcmul_(warped, warped)
+            if c is not None:
+                c.add_(seen)
+        else:  # the last view's sums are finished in its own block buffers
+            q.addcmul_(warped, warped)
+            mean = warped.add_(t) if inplace else warped + t
+            n = None if c is None else (seen.add_(c) if inplace else seen + c)
+        if last:
+            inv = (1.0 / (N + 1)) if n is None else n.reciprocal()
+            if inplace:
+                mean.mul_(inv)
+                q.mul_(inv).addcmul_(mean, mean, value=-1)
+                if not opts.squared_reference_mean:  # rounding below zero; the
+                    q.clamp_min_(0)                  # released formula can be < 0
+            else:
+                mean = mean * inv
+                q = torch.addcmul(q * inv, mean, mean, value=-1)
+                squares = q if opts.squared_reference_mean else q.clamp_min(0)
+
     i = -1  # no enumerate(): its reused result tuple would keep the last view alive
     for feat in source_views(src_features, B, C, srcs):
         i += 1
@@ -155,55 +213,15 @@ def variance_cost_volume(
         feat = feat.contiguous(memory_format=torch.channels_last)
         rays, offset = reference_rays(ref, srcs.view(i), d_all.dtype, normalized=True)
         first, last = i == 0, i == N - 1
-        for r0 in range(0, H, rows):
-            r1 = min(H, r0 + rows)
-            warped, valid = sample_along_rays(
-                feat, rays[:, r0:r1], offset, d_all[:, :, r0:r1],
-                align_corners=not opts.released_sampling,
-                zero_outside=not opts.count_all_views,
-            )
-            seen = None if opts.count_all_views else valid.unsqueeze(1).to(dtype)
-            t, q, c = (None if a is None else a[:, :, :, r0:r1] for a in (total, squares, count))
-            if first:  # the reference is counted once, with the first view
-                rf = ref_features[:, :, None, r0:r1]
-                rsq = rf * rf
-                # The released code squares the reference in place before summing.
-                base = rsq if opts.squared_reference_mean else rf
-                if inplace:
-                    torch.add(warped, base, out=t)
-                    torch.addcmul(rsq, warped, warped, out=q)
-                    if c is not None:
-                        torch.add(seen, 1, out=c)
-                else:
-                    t, q = warped + base, torch.addcmul(rsq, warped, warped)
-                    c = None if seen is None else seen + 1
-                    total, squares, count = t, q, c
-                del rf, rsq, base
-                if last:
-                    mean, n = t, c
-            elif not last:
-                t.add_(warped)
-                q.addcmul_(warped, warped)
-                if c is not None:
-                    c.add_(seen)
-            else:  # the last view's sums are finished in its own block buffers
-                q.addcmul_(warped, warped)
-                mean = warped.add_(t) if inplace else warped + t
-                n = None if c is None else (seen.add_(c) if inplace else seen + c)
-            if last:
-                inv = (1.0 / (N + 1)) if n is None else n.reciprocal()
-                if inplace:
-                    mean.mul_(inv)
-                    q.mul_(inv).addcmul_(mean, mean, value=-1)
-                    if not opts.squared_reference_mean:  # rounding below zero; the
-                        q.clamp_min_(0)                  # released formula can be < 0
-                else:
-                    mean = mean * inv
-                    q = torch.addcmul(q * inv, mean, mean, value=-1)
-                    squares = q if opts.squared_reference_mean else q.clamp_min(0)
-                del mean, inv, n
-            del warped, seen, t, q, c
-        del feat, rays, offset
+        view = functools.partial(block, feat=feat, rays=rays, offset=offset, first=first,
+                                 last=last)
+        starts = range(0, H, rows)
+        if run_blocks is None or len(starts) == 1:
+            for r0 in starts:
+                view(r0)
+        else:  # the blocks of one view write disjoint rows: any order gives the same sums
+            run_blocks(view, starts)
+        del feat, rays, offset, view
     return squares
 
 

@@ -402,7 +402,10 @@ class CVPMVSNet(nn.Module):
                         up = chosen
                         hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
             engine.before_volume()
-            cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp, opts.variance_options())
+            with engine.worker_pool() as workers:
+                cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp,
+                                            opts.variance_options(),
+                                            None if workers is None else workers.map)
             passes = cfg.propagation_passes if select else 0
             del x, src_f, feats
             if not passes:

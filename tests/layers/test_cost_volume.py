@@ -195,3 +195,37 @@ def test_bad_inputs_name_the_argument():
         variance_cost_volume(ref_f, src_f[:, :2], ref, srcs, hyp)
     with pytest.raises(ValueError, match="depth_hypotheses"):
         variance_cost_volume(ref_f, src_f, ref, srcs, -hyp)
+
+
+@pytest.mark.parametrize("released", [False, True])
+def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch, released):
+    """``run_blocks`` gets every block start of each view; blocks run backwards, or on
+    single-threaded workers, give the serial volume bit for bit (and the naive one)."""
+    import cvptools.layers.cost_volume as cv
+    from cvptools.engine.workers import SingleThreadWorkers, worker_support
+    from cvptools.layers.cost_volume import VarianceOptions
+
+    monkeypatch.setattr(cv, "WARP_CHUNK_SAMPLES", 2 * (2 * 4 * 8))  # 2 rows (B M W): 3 blocks
+    cams, ref, srcs, ref_f, src_f = _setup(seed=5)
+    hyp = torch.tensor([[8.0, 9.0, 10.5, 12.0], [8.5, 9.5, 11.0, 13.0]], dtype=torch.float64)
+    opts = VarianceOptions(squared_reference_mean=True, count_all_views=True,
+                           released_sampling=True) if released else None
+    calls = []
+
+    def backwards(fn, starts):
+        calls.append(list(starts))
+        for r0 in reversed(starts):
+            fn(r0)
+
+    with torch.no_grad():
+        serial = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts)
+        got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts, run_blocks=backwards)
+        assert calls == [[0, 2, 4]] * 3  # each of the 3 views, all its blocks
+        assert torch.equal(got, serial)
+        if worker_support()[0]:
+            with SingleThreadWorkers(2) as workers:
+                on_workers = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts,
+                                                  run_blocks=workers.map)
+            assert torch.equal(on_workers, serial)
+    if not released:
+        torch.testing.assert_close(serial, _naive(cams, ref_f, src_f, hyp), rtol=0, atol=1e-6)
