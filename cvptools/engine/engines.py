@@ -76,8 +76,9 @@ class Engine(abc.ABC):
 
     def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
         """A context giving the :class:`~cvptools.engine.workers.SingleThreadWorkers` that
-        independent blocks of the model's work (the cost volume's rows) may run on, or None
-        to run them in the calling thread. None by default."""
+        independent blocks of the model's work (the cost volume's rows, the depth selection's
+        scoring blocks) may run on, or None to run them in the calling thread. None by
+        default."""
         return contextlib.nullcontext(None)
 
 
@@ -151,8 +152,9 @@ class FastEngine(Engine):
             is a small share of the work.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
-        workers: single-threaded workers that share out the feature network's tiles and
-            the cost volume's blocks of rows (:mod:`~cvptools.engine.workers`,
+        workers: single-threaded workers that share out the feature network's tiles, the
+            cost volume's blocks of rows and the depth selection's scoring blocks
+            (:mod:`~cvptools.engine.workers`,
             :meth:`worker_pool`): ``"auto"`` (as many as the calling thread's
             ``torch.get_num_threads()`` where the OpenMP runtime allows it, else none), None
             or 0 (the tiles one after another, each conv on torch's threads) or an int >= 2.

@@ -9,7 +9,8 @@ neighbours as candidates and keeps, per pixel, the one the features match best.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -45,6 +46,7 @@ def select_depth_candidates(
     discontinuity: float = 1.0,
     best_views: int = 2,
     score_all: bool | None = None,
+    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
 ) -> torch.Tensor:
     """Replace the upsampled depth at coarse depth discontinuities by the best-matching candidate.
 
@@ -87,6 +89,12 @@ def select_depth_candidates(
             used).
         score_all: score every pixel instead of gathering the flagged ones; None: while a
             graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`).
+        run_blocks: how each source view's blocks of gathered pixels are scored:
+            ``run_blocks(fn, starts)`` must call ``fn(p0)`` once for every ``p0`` in
+            ``starts`` and return when all have ended, in any order or at once (each block
+            writes its own scores), e.g. :meth:`cvptools.engine.SingleThreadWorkers.map`.
+            None scores them one after another in the calling thread. The result is the
+            same. (Not used with ``score_all``.)
 
     Returns:
         ``(B, H, W)`` depth.
@@ -140,7 +148,8 @@ def select_depth_candidates(
         cands = torch.cat([upsampled.reshape(B, 1, HW).gather(2, at_c[:, None]),
                            coarse.reshape(B, 1, h * w).expand(-1, k * k, -1)
                            .gather(2, nb)], 1)  # (B, K, P)
-        cost = _best_views_cost(ref_features, views, ref, srcs, cands, at_c, best_views)
+        cost = _best_views_cost(ref_features, views, ref, srcs, cands, at_c, best_views,
+                                run_blocks)
         flagged = _flat_indices(edge.reshape(B, HW))  # (B, E)
         flagged_c = flagged.clamp_max(HW - 1)
         if box > 1:  # (with box 1 the flagged pixels are the scored ones)
@@ -294,28 +303,37 @@ def _best_views_cost(
     depth: torch.Tensor,
     at: torch.Tensor,
     best_views: int,
+    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
 ) -> torch.Tensor:
     """``(B, K, P)`` float32 scores of the candidate depths ``depth`` ``(B, K, P)`` at the
     reference pixels of flat indices ``at`` ``(B, P)`` (+inf: seen by too few views).
 
     The pixels are one row of ``P`` per sample, so the warping works on ``(B, K, 1, P)``
-    depths along the gathered reference rays.
+    depths along the gathered reference rays; ``run_blocks`` as in
+    :func:`select_depth_candidates`.
     """
     B, C = ref_features.shape[:2]
     K, P = depth.shape[1:]
     ref_f = ref_features.reshape(B, C, -1).gather(2, at[:, None].expand(-1, C, -1)).float()
     per_view = torch.empty(B, len(views), K, P, device=depth.device)
     chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
+
+    def block(p0: int, i: int, feat: torch.Tensor, rays: torch.Tensor, b: torch.Tensor) -> None:
+        p1 = min(P, p0 + chunk)  # the gathered pixels as one row: (B, K, 1, p) depths
+        warped, valid = sample_along_rays(feat, rays[:, None, p0:p1], b, depth[:, :, None, p0:p1])
+        warped = warped[:, :, :, 0].float()  # (B, C, K, p)
+        score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
+        per_view[:, i, :, p0:p1] = score.masked_fill_(~valid[:, :, 0], float("inf"))
+
     for i, feat in enumerate(views):
         rays, b = reference_rays(ref, srcs.view(i), depth.dtype, at, normalized=True)
-        for p0 in range(0, P, chunk):  # the gathered pixels as one row: (B, K, 1, p) depths
-            p1 = min(P, p0 + chunk)
-            warped, valid = sample_along_rays(
-                feat, rays[:, None, p0:p1], b, depth[:, :, None, p0:p1]
-            )
-            warped = warped[:, :, :, 0].float()  # (B, C, K, p)
-            score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
-            per_view[:, i, :, p0:p1] = score.masked_fill_(~valid[:, :, 0], float("inf"))
+        view = functools.partial(block, i=i, feat=feat, rays=rays, b=b)
+        starts = range(0, P, chunk)
+        if run_blocks is None or len(starts) == 1:
+            for p0 in starts:
+                view(p0)
+        else:  # disjoint scores: any order gives the same
+            run_blocks(view, starts)
     kept = min(best_views, len(views))
     return per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
 

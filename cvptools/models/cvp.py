@@ -395,9 +395,11 @@ class CVPMVSNet(nn.Module):
                 up = upsample_depth(depth, clamp=not opts.unclamped_upsampling)
                 hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
                 if select:
-                    chosen = select_depth_candidates(
-                        up, depth, ref_f, kept_f, ref_l, kept_cams, rng.span
-                    )
+                    with engine.worker_pool() as workers:
+                        chosen = select_depth_candidates(
+                            up, depth, ref_f, kept_f, ref_l, kept_cams, rng.span,
+                            run_blocks=None if workers is None else workers.map,
+                        )
                     if chosen is not up:
                         up = chosen
                         hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
@@ -419,9 +421,11 @@ class CVPMVSNet(nn.Module):
                 conf = truncated_window_confidence(prob, cfg.confidence_window)
             del prob
             for _ in range(passes):  # the same selection on this level's own estimate
-                depth = select_depth_candidates(
-                    depth, depth, ref_f, kept_f, ref_l, kept_cams, rng.span
-                )
+                with engine.worker_pool() as workers:
+                    depth = select_depth_candidates(
+                        depth, depth, ref_f, kept_f, ref_l, kept_cams, rng.span,
+                        run_blocks=None if workers is None else workers.map,
+                    )
             if passes:
                 del ref_f, kept_f
             per_level[level] = (depth, conf, hyp, rng, up, logits)

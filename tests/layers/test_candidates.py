@@ -204,3 +204,32 @@ def test_chosen_depth_carries_its_gradient():
         assert len(hits) == 1  # random coarse values: the source pixel is unique
         expect[0, hits[0, 0], hits[0, 1]] += weights[0, y, x]
     torch.testing.assert_close(g_c, expect, rtol=1e-12, atol=1e-12)
+
+
+def test_scoring_blocks_in_any_order_or_on_workers_give_the_same_choice(monkeypatch):
+    """``run_blocks`` gets every block of gathered pixels of each source view; blocks scored
+    backwards, or on single-threaded workers, give the serial (brute-force) choice."""
+    import cvptools.layers.candidates as cd
+    from cvptools.engine.workers import SingleThreadWorkers, worker_support
+
+    monkeypatch.setattr(cd, "SCORE_CHUNK_SAMPLES", 26 * 5)  # 5 pixels of 26 candidates a block
+    ref, srcs, feats, coarse = _setup(7)
+    up = upsample_depth(coarse)
+    span = torch.full_like(up, 1.0)
+    args = (up, coarse, feats[:, 0], feats[:, 1:], ref, srcs, span, 2, 3, 0.8, 0.5, 2)
+    serial = select_depth_candidates(*args)
+    calls = []
+
+    def backwards(fn, starts):
+        calls.append(list(starts))
+        for p0 in reversed(starts):
+            fn(p0)
+
+    got = select_depth_candidates(*args, run_blocks=backwards)
+    assert len(calls) == 4 and all(c == calls[0] and len(c) > 2 for c in calls)  # 4 views
+    assert torch.equal(got, serial) and (got != up).any()
+    torch.testing.assert_close(serial, _brute_force(up, coarse, feats, ref, srcs, span, 2, 3,
+                                                    0.8, 0.5, 2), rtol=0, atol=1e-12)
+    if worker_support()[0]:
+        with SingleThreadWorkers(2) as workers:
+            assert torch.equal(select_depth_candidates(*args, run_blocks=workers.map), serial)
