@@ -9,8 +9,9 @@ An engine decides how to execute it:
   BatchNorm folded into the convs, the banded one-output head, the regulariser streamed in
   chunks of rows (:mod:`~cvptools.engine.rowstream`, :mod:`~cvptools.engine.regularizer`),
   the feature network in spatial tiles (:mod:`~cvptools.engine.tiling`,
-  :mod:`~cvptools.engine.features`), the tiles shared out to single-threaded workers
-  (:mod:`~cvptools.engine.workers`, :attr:`FastEngine.workers`). It runs the plain module
+  :mod:`~cvptools.engine.features`), the tiles and the model's independent blocks shared
+  out to single-threaded workers (:mod:`~cvptools.engine.workers`,
+  :attr:`FastEngine.workers`). It runs the plain module
   whenever autograd is recording, the module is in training mode or is not of the expected
   structure;
 - ``"auto"``: ``"fast"`` on CPU when the oneDNN probe passes, ``"plain"`` elsewhere.

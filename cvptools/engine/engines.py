@@ -15,7 +15,7 @@ from cvptools._int_checks import check_int
 from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
-from cvptools.engine.workers import SingleThreadWorkers, resolve_workers
+from cvptools.engine.workers import SingleThreadWorkers, check_workers, resolve_workers
 from cvptools.layers.regularization import BatchNormStats, per_sample_batch_stats
 from cvptools.runtime import release_free_heap
 
@@ -157,14 +157,15 @@ class FastEngine(Engine):
             (:mod:`~cvptools.engine.workers`,
             :meth:`worker_pool`): ``"auto"`` (as many as the calling thread's
             ``torch.get_num_threads()`` where the OpenMP runtime allows it, else none), None
-            or 0 (the tiles one after another, each conv on torch's threads) or an int >= 2.
+            or 0 (the pieces one after another, each operator on torch's threads) or an int
+            >= 2.
             Each worker takes the next piece when free, so a core shared with another
             process slows that work by its lost share, where OpenMP's even split of every
             operator waits for it; on a quiet machine the workers are as fast or faster (no
             barrier per operator). Two tiles are in flight at once, so the feature working
             memory doubles (about 32 MiB more at the default tile size). An int on a
             machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
-            raises when the features run.
+            raises when the model runs.
         release_heap: before each cost volume and each source view streamed into it, give
             the C heap's free pages back to the system
             (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held
@@ -183,10 +184,7 @@ class FastEngine(Engine):
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             check_int(getattr(self, field), field, optional=True)
-        w = self.workers
-        if not (w is None or w == "auto" or (isinstance(w, int) and not isinstance(w, bool)
-                                            and (w == 0 or w >= 2))):
-            raise ValueError(f"workers must be 'auto', None, 0 or an int >= 2, got {w!r}")
+        check_workers(self.workers)
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)

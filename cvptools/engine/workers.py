@@ -1,4 +1,4 @@
-"""Single-threaded CPU workers for independent pieces of work (the feature network's tiles).
+"""Single-threaded CPU workers for independent pieces of work (feature tiles, blocks).
 
 OpenMP splits each of torch's CPU operators evenly over its threads, and the operator ends
 when its slowest thread does. When another process shares one of the cores, every operator
@@ -26,7 +26,7 @@ import torch
 
 from cvptools._int_checks import check_int
 
-__all__ = ["SingleThreadWorkers", "resolve_workers", "worker_support"]
+__all__ = ["SingleThreadWorkers", "check_workers", "resolve_workers", "worker_support"]
 
 T = TypeVar("T")
 
@@ -65,6 +65,15 @@ def worker_support() -> tuple[bool, str]:
     return lib is not None, why
 
 
+def check_workers(workers: object) -> None:
+    """Raise ``ValueError`` unless ``workers`` is ``"auto"``, None, 0 or an int >= 2 (one
+    single-threaded worker would only be slower than the calling thread)."""
+    if not (workers is None or workers == "auto" or (
+            isinstance(workers, int) and not isinstance(workers, bool)
+            and (workers == 0 or workers >= 2))):
+        raise ValueError(f"workers must be 'auto', None, 0 or an int >= 2, got {workers!r}")
+
+
 def resolve_workers(workers: int | str | None) -> int:
     """The worker count a setting gives in the calling thread (0: no workers).
 
@@ -77,22 +86,18 @@ def resolve_workers(workers: int | str | None) -> int:
         The count, 0 or >= 2.
 
     Raises:
-        ValueError: ``workers`` is not one of these, or 1 (one single-threaded worker would
-            only be slower than the calling thread).
+        ValueError: ``workers`` is not one of these (:func:`check_workers`).
         RuntimeError: an int is asked for and :func:`worker_support` does not hold.
     """
-    if workers is None:
+    check_workers(workers)
+    if not workers:
         return 0
+    supported, why = worker_support()
     if workers == "auto":
         n = torch.get_num_threads()
-        return n if n >= 2 and worker_support()[0] else 0
-    if isinstance(workers, str):
-        raise ValueError(f"workers must be 'auto', None or an int >= 2, got {workers!r}")
-    check_int(workers, "workers", minimum=0)
-    if workers == 1:
-        raise ValueError("workers must be 'auto', None, 0 or an int >= 2, got 1")
-    if workers and not worker_support()[0]:
-        raise RuntimeError(f"workers={workers} cannot run here: {worker_support()[1]}")
+        return n if n >= 2 and supported else 0
+    if not supported:
+        raise RuntimeError(f"workers={workers} cannot run here: {why}")
     return workers
 
 

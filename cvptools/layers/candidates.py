@@ -10,7 +10,7 @@ neighbours as candidates and keeps, per pixel, the one the features match best.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -20,7 +20,7 @@ from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.tracing import is_tracing
 from cvptools.geometry.warping import reference_rays, sample_along_rays
-from cvptools.layers.cost_volume import source_views
+from cvptools.layers.cost_volume import BlockRunner, for_each_block, source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
 
@@ -46,7 +46,7 @@ def select_depth_candidates(
     discontinuity: float = 1.0,
     best_views: int = 2,
     score_all: bool | None = None,
-    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
+    run_blocks: BlockRunner | None = None,
 ) -> torch.Tensor:
     """Replace the upsampled depth at coarse depth discontinuities by the best-matching candidate.
 
@@ -89,12 +89,11 @@ def select_depth_candidates(
             used).
         score_all: score every pixel instead of gathering the flagged ones; None: while a
             graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`).
-        run_blocks: how each source view's blocks of gathered pixels are scored:
-            ``run_blocks(fn, starts)`` must call ``fn(p0)`` once for every ``p0`` in
-            ``starts`` and return when all have ended, in any order or at once (each block
-            writes its own scores), e.g. :meth:`cvptools.engine.SingleThreadWorkers.map`.
-            None scores them one after another in the calling thread. The result is the
-            same. (Not used with ``score_all``.)
+        run_blocks: how each source view's blocks of gathered pixels are scored
+            (:data:`~cvptools.layers.cost_volume.BlockRunner`, called with each block's
+            first pixel; each block writes its own scores). None scores them one after
+            another in the calling thread. The result is the same. (Not used with
+            ``score_all``.)
 
     Returns:
         ``(B, H, W)`` depth.
@@ -303,7 +302,7 @@ def _best_views_cost(
     depth: torch.Tensor,
     at: torch.Tensor,
     best_views: int,
-    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
+    run_blocks: BlockRunner | None = None,
 ) -> torch.Tensor:
     """``(B, K, P)`` float32 scores of the candidate depths ``depth`` ``(B, K, P)`` at the
     reference pixels of flat indices ``at`` ``(B, P)`` (+inf: seen by too few views).
@@ -328,12 +327,7 @@ def _best_views_cost(
     for i, feat in enumerate(views):
         rays, b = reference_rays(ref, srcs.view(i), depth.dtype, at, normalized=True)
         view = functools.partial(block, i=i, feat=feat, rays=rays, b=b)
-        starts = range(0, P, chunk)
-        if run_blocks is None or len(starts) == 1:
-            for p0 in starts:
-                view(p0)
-        else:  # disjoint scores: any order gives the same
-            run_blocks(view, starts)
+        for_each_block(view, range(0, P, chunk), run_blocks)  # disjoint scores
     kept = min(best_views, len(views))
     return per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
 

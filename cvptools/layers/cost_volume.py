@@ -16,7 +16,7 @@ from cvptools.geometry.warping import check_hypotheses, reference_rays, sample_a
 
 __all__ = [
     "variance_cost_volume", "VarianceCostVolume", "VarianceOptions", "WARP_CHUNK_SAMPLES",
-    "source_views",
+    "source_views", "BlockRunner", "for_each_block",
 ]
 
 
@@ -48,6 +48,24 @@ class VarianceOptions:
     count_all_views: bool = False
     released_sampling: bool = False
     require_positive: bool = True
+
+
+#: How independent blocks of work run: ``run_blocks(fn, starts)`` must call ``fn(start)``
+#: once for every start and return when all have ended, in any order or at once (e.g.
+#: :meth:`cvptools.engine.SingleThreadWorkers.map`).
+BlockRunner = Callable[[Callable[[int], None], Sequence[int]], object]
+
+
+def for_each_block(fn: Callable[[int], None], starts: Sequence[int],
+                   run_blocks: BlockRunner | None = None) -> None:
+    """``fn(start)`` for every start: through ``run_blocks`` where given and there is more
+    than one block, else one after another in the calling thread. The blocks must be
+    independent (each writes its own part of the result)."""
+    if run_blocks is None or len(starts) == 1:
+        for start in starts:
+            fn(start)
+    else:
+        run_blocks(fn, starts)
 
 
 def _rows_per_block(B: int, M: int, H: int, W: int) -> int:
@@ -84,7 +102,7 @@ def variance_cost_volume(
     srcs: Camera,
     depth_hypotheses: torch.Tensor,
     options: VarianceOptions | None = None,
-    run_blocks: Callable[[Callable[[int], None], Sequence[int]], object] | None = None,
+    run_blocks: BlockRunner | None = None,
 ) -> torch.Tensor:
     """The paper's variance cost over the reference and ``N`` source views.
 
@@ -116,12 +134,10 @@ def variance_cost_volume(
         srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
         options: :class:`VarianceOptions` (default: the paper's variance).
-        run_blocks: how one source view's blocks of rows run: ``run_blocks(fn, starts)``
-            must call ``fn(r0)`` once for every first row ``r0`` in ``starts`` and return
-            when all have ended, in any order or at once (each block writes its own rows of
-            the sums), e.g. :meth:`cvptools.engine.SingleThreadWorkers.map`. None runs them
-            one after another in the calling thread. The views stay in order, so the volume
-            is the same.
+        run_blocks: how one source view's blocks of rows run (:data:`BlockRunner`, called
+            with each block's first row; each block writes its own rows of the sums). None
+            runs them one after another in the calling thread. The views stay in order, so
+            the volume is the same.
 
     Returns:
         The cost volume ``(B, C, M, H, W)``.
@@ -215,12 +231,7 @@ def variance_cost_volume(
         first, last = i == 0, i == N - 1
         view = functools.partial(block, feat=feat, rays=rays, offset=offset, first=first,
                                  last=last)
-        starts = range(0, H, rows)
-        if run_blocks is None or len(starts) == 1:
-            for r0 in starts:
-                view(r0)
-        else:  # the blocks of one view write disjoint rows: any order gives the same sums
-            run_blocks(view, starts)
+        for_each_block(view, range(0, H, rows), run_blocks)  # disjoint rows of the sums
         del feat, rays, offset, view
     return squares
 

@@ -368,67 +368,66 @@ class CVPMVSNet(nn.Module):
         fp32_levels = min(BF16_FLOAT32_LEVELS, levels - 1)  # only matters for bf16
         per_level: dict[int, tuple] = {}
         depth = None
-        for level in range(levels - 1, -1, -1):
-            lp = bf16 and level < levels - fp32_levels
-            cams_l = level_cameras(cams, level, opts.intrinsics_scaling)
-            ref_l, srcs_l = cams_l.view(0), cams_l[:, 1:]
-            x = pyramid.pop()  # this level's images; the coarser ones are not kept
-            select = cfg.upsampling == "select" and depth is not None
-            # The selection scores on the first `keep` sources; their features and the
-            # reference's stay for the level. Without autograd every other source's features
-            # are made when the cost volume reads them, so memory is flat in V.
-            keep = min(V - 1, cfg.selection_views) if select else 0
-            if grad:
-                feats = self._features(engine, x, lp)
-                src_f = feats[:, 1:]
-            else:
-                feats = self._features(engine, x[:, :1 + keep], lp)
-                src_f = self._view_features(engine, x, lp, feats[:, 1:])
-            ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
-            if depth is None:
-                hyp = coarse_planes(
-                    depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes,
-                    opts.plane_set,
-                )
-                rng, up = None, None
-            else:
-                up = upsample_depth(depth, clamp=not opts.unclamped_upsampling)
-                hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
-                if select:
-                    with engine.worker_pool() as workers:
+        # One pool of workers for the levels' independent blocks (cost volume, selection).
+        with engine.worker_pool() as workers:
+            run_blocks = None if workers is None else workers.map
+            for level in range(levels - 1, -1, -1):
+                lp = bf16 and level < levels - fp32_levels
+                cams_l = level_cameras(cams, level, opts.intrinsics_scaling)
+                ref_l, srcs_l = cams_l.view(0), cams_l[:, 1:]
+                x = pyramid.pop()  # this level's images; the coarser ones are not kept
+                select = cfg.upsampling == "select" and depth is not None
+                # The selection scores on the first `keep` sources; their features and the
+                # reference's stay for the level. Without autograd every other source's features
+                # are made when the cost volume reads them, so memory is flat in V.
+                keep = min(V - 1, cfg.selection_views) if select else 0
+                if grad:
+                    feats = self._features(engine, x, lp)
+                    src_f = feats[:, 1:]
+                else:
+                    feats = self._features(engine, x[:, :1 + keep], lp)
+                    src_f = self._view_features(engine, x, lp, feats[:, 1:])
+                ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
+                if depth is None:
+                    hyp = coarse_planes(
+                        depth_min.to(geo_dtype), depth_max.to(geo_dtype), cfg.coarse_planes,
+                        opts.plane_set,
+                    )
+                    rng, up = None, None
+                else:
+                    up = upsample_depth(depth, clamp=not opts.unclamped_upsampling)
+                    hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
+                    if select:
                         chosen = select_depth_candidates(
                             up, depth, ref_f, kept_f, ref_l, kept_cams, rng.span,
-                            run_blocks=None if workers is None else workers.map,
+                            run_blocks=run_blocks,
                         )
-                    if chosen is not up:
-                        up = chosen
-                        hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
-            engine.before_volume()
-            with engine.worker_pool() as workers:
+                        if chosen is not up:
+                            up = chosen
+                            hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
+                engine.before_volume()
                 cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp,
-                                            opts.variance_options(),
-                                            None if workers is None else workers.map)
-            passes = cfg.propagation_passes if select else 0
-            del x, src_f, feats
-            if not passes:
-                del ref_f, kept_f
-            logits = self._regularize(engine, cost, lp, step=levels - 1 - level)
-            del cost
-            depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
-            if level == levels - 1 and not self.training and not is_tracing():
-                self._warn_if_range_misses_scene(prob, depth_min, depth_max)
-            if opts.confidence_window:
-                conf = truncated_window_confidence(prob, cfg.confidence_window)
-            del prob
-            for _ in range(passes):  # the same selection on this level's own estimate
-                with engine.worker_pool() as workers:
+                                            opts.variance_options(), run_blocks)
+                passes = cfg.propagation_passes if select else 0
+                del x, src_f, feats
+                if not passes:
+                    del ref_f, kept_f
+                logits = self._regularize(engine, cost, lp, step=levels - 1 - level)
+                del cost
+                depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
+                if level == levels - 1 and not self.training and not is_tracing():
+                    self._warn_if_range_misses_scene(prob, depth_min, depth_max)
+                if opts.confidence_window:
+                    conf = truncated_window_confidence(prob, cfg.confidence_window)
+                del prob
+                for _ in range(passes):  # the same selection on this level's own estimate
                     depth = select_depth_candidates(
                         depth, depth, ref_f, kept_f, ref_l, kept_cams, rng.span,
-                        run_blocks=None if workers is None else workers.map,
+                        run_blocks=run_blocks,
                     )
-            if passes:
-                del ref_f, kept_f
-            per_level[level] = (depth, conf, hyp, rng, up, logits)
+                if passes:
+                    del ref_f, kept_f
+                per_level[level] = (depth, conf, hyp, rng, up, logits)
         out = CVPOutput(depth=per_level[0][0], confidence=per_level[0][1])
         for level in range(levels):
             d, c, h, r, u, lg = per_level[level]

@@ -167,10 +167,10 @@ def distributed_env() -> tuple[int, int, int]:
 def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
     """One line saying how ``model`` runs on ``device``: the device (for a CPU its model,
     torch's CPU capability and whether bfloat16 is native), the threads, the precision and
-    the engine ``model.config`` resolve to there (for the fast engine, with its feature
-    workers, :attr:`~cvptools.engine.FastEngine.workers`), e.g. ``"cpu (AMD EPYC 7B13, torch
-    CPU capability AVX2, bf16 emulated), 2 threads, fp32, fast engine with 2 feature
-    workers, norm_stats=level"``."""
+    the engine ``model.config`` resolve to there (for the fast engine, with its
+    single-threaded workers, :attr:`~cvptools.engine.FastEngine.workers`), e.g. ``"cpu (AMD
+    EPYC 7B13, torch CPU capability AVX2, bf16 emulated), 2 threads, fp32, fast engine with
+    2 workers, norm_stats=level"``."""
     from cvptools.engine import FastEngine, resolve_engine
     from cvptools.engine.precision import describe_cpu, resolve_precision
     from cvptools.engine.workers import resolve_workers, worker_support
@@ -186,8 +186,8 @@ def describe_execution(model: CVPMVSNet, device: torch.device | str) -> str:
     if isinstance(engine, FastEngine):
         n = resolve_workers(engine.workers)
         supported, why = worker_support()
-        how += f" with {n} feature workers" if n else \
-            " without feature workers" + ("" if supported else f" ({why})")
+        how += f" with {n} workers" if n else \
+            " without workers" + ("" if supported else f" ({why})")
     return f"{where}, {precision}, {how}, norm_stats={model.config.norm_stats}"
 
 

@@ -95,11 +95,11 @@ def test_describe_execution_names_what_runs_and_leaves_the_warning_to_the_forwar
         warnings.simplefilter("error")
         line = describe_execution(net, "cpu")
     engine = resolve_engine(net.config.engine, torch.device("cpu")).name
-    if engine == "fast":  # the feature workers it runs with (FastEngine.workers)
+    if engine == "fast":  # the workers it runs with (FastEngine.workers)
         from cvptools.engine.workers import resolve_workers, worker_support
 
         n = resolve_workers("auto")
-        engine += f" engine with {n} feature workers" if n else " engine without feature workers"
+        engine += f" engine with {n} workers" if n else " engine without workers"
         if not worker_support()[0]:
             engine += f" ({worker_support()[1]})"
     else:
