@@ -41,11 +41,14 @@ class Engine(abc.ABC):
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
         beside_volume: bool = False,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         """Features of ``(N, 3, H, W)`` images: ``(N, F, H, W)`` in ``memory_format``, in the
         active autocast dtype when autocast is on, else ``images.dtype``. ``beside_volume``:
         the call runs while a cost volume's buffers are held (a source view streamed into
-        it), so an engine may trade a little speed for less working memory."""
+        it), so an engine may trade a little speed for less working memory. ``workers``
+        (from :meth:`worker_pool`): the pool an engine that shares out the work uses; None:
+        such an engine opens its own for the call."""
 
     @abc.abstractmethod
     def regularize(
@@ -54,6 +57,7 @@ class Engine(abc.ABC):
         cost: torch.Tensor,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``.
 
@@ -62,6 +66,8 @@ class Engine(abc.ABC):
         these fixed statistics (``regularizer(cost, stats)``, a
         :class:`~cvptools.layers.CostRegularization3D`); neither: the module as it is (eval
         mode: the running statistics). ``volume_stats`` and ``stats`` exclude each other.
+        ``workers`` (from :meth:`worker_pool`): workers the engine may split the volume's
+        work over; the result is the same.
         """
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
@@ -76,9 +82,11 @@ class Engine(abc.ABC):
 
     def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
         """A context giving the :class:`~cvptools.engine.workers.SingleThreadWorkers` that
-        independent blocks of the model's work (the cost volume's rows, the depth selection's
-        scoring blocks) may run on, or None to run them in the calling thread. None by
-        default."""
+        independent pieces of the model's work (feature tiles, the cost volume's rows,
+        regulariser windows, the depth selection's scoring blocks) may run on, or None to run
+        them in the calling thread. None by default. A model opens one for its whole forward:
+        each worker thread keeps its own C heap arena, so fewer threads hold less freed
+        memory."""
         return contextlib.nullcontext(None)
 
 
@@ -113,6 +121,7 @@ class PlainEngine(Engine):
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
         beside_volume: bool = False,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         return _plain_features(feature_net, images, memory_format)
 
@@ -122,6 +131,7 @@ class PlainEngine(Engine):
         cost: torch.Tensor,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         return _plain_regularize(regularizer, cost, volume_stats, stats)
 
@@ -153,17 +163,19 @@ class FastEngine(Engine):
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
         workers: single-threaded workers that share out the feature network's tiles, the
-            cost volume's blocks of rows and the depth selection's scoring blocks
-            (:mod:`~cvptools.engine.workers`,
-            :meth:`worker_pool`): ``"auto"`` (as many as the calling thread's
+            cost volume's blocks of rows, the regulariser's windows (``split_halo_share``)
+            and the depth selection's scoring blocks (:mod:`~cvptools.engine.workers`,
+            :meth:`worker_pool`; a model opens one pool for its whole forward):
+            ``"auto"`` (as many as the calling thread's
             ``torch.get_num_threads()`` where the OpenMP runtime allows it, else none), None
             or 0 (the pieces one after another, each operator on torch's threads) or an int
             >= 2.
             Each worker takes the next piece when free, so a core shared with another
             process slows that work by its lost share, where OpenMP's even split of every
             operator waits for it; on a quiet machine the workers are as fast or faster (no
-            barrier per operator). Two tiles are in flight at once, so the feature working
-            memory doubles (about 32 MiB more at the default tile size). An int on a
+            barrier per operator). Two tiles (or regulariser windows) are in flight at once,
+            so the feature working memory doubles (about 32 MiB more at the default tile
+            size); each window streams in chunks of ``chunk_bytes / workers``. An int on a
             machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
             raises when the model runs.
         release_heap: before each cost volume and each source view streamed into it, give
@@ -171,6 +183,15 @@ class FastEngine(Engine):
             (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held
             in the heap's free lists otherwise add ~0.1 GiB to the peak memory of a 640x480
             forward. No allocator setting changes.
+        split_halo_share: with workers (from :meth:`worker_pool`), the regulariser splits a
+            cost volume into one window of columns or rows per worker, each with a halo of
+            the network's receptive radius (18 px), when the halos add at most this share of
+            the voxels (:func:`~cvptools.engine.regularizer.split_windows`); None never
+            splits. Beside a busy process the windows lose only the shared core's share,
+            where OpenMP's even split of every conv waits for that core; on a quiet machine
+            the split costs the halos' share. The default, 0.12, splits the volumes of
+            640x480 and 320x240 images (6% and 11% more voxels with two workers), not
+            coarser ones.
     """
 
     tile_pixels: int | None = 2**16
@@ -179,12 +200,17 @@ class FastEngine(Engine):
     channels_last: bool = True
     release_heap: bool = True
     workers: int | str | None = "auto"
+    split_halo_share: float | None = 0.12
     name: ClassVar[str] = "fast"
 
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             check_int(getattr(self, field), field, optional=True)
         check_workers(self.workers)
+        share = self.split_halo_share
+        if share is not None and (isinstance(share, bool) or not isinstance(share, (int, float))
+                                  or not 0 <= share):
+            raise ValueError(f"split_halo_share must be None or a number >= 0, got {share!r}")
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)
@@ -203,13 +229,15 @@ class FastEngine(Engine):
         images: torch.Tensor,
         memory_format: torch.memory_format = torch.contiguous_format,
         beside_volume: bool = False,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         if not feat.can_run_fast(feature_net):
             return _plain_features(feature_net, images, memory_format)
         tile = self.beside_volume_tile_pixels if beside_volume else self.tile_pixels
-        with self.worker_pool() as workers:
+        pool = contextlib.nullcontext(workers) if workers is not None else self.worker_pool()
+        with pool as w:
             return feat.fast_features(feature_net, images, memory_format, tile,
-                                      self.channels_last, workers)
+                                      self.channels_last, w)
 
     def regularize(
         self,
@@ -217,6 +245,7 @@ class FastEngine(Engine):
         cost: torch.Tensor,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         if not reg.can_run_fast(regularizer, volume_stats, fixed_stats=stats is not None):
             return _plain_regularize(regularizer, cost, volume_stats, stats)
@@ -228,7 +257,7 @@ class FastEngine(Engine):
         if stats is not None:
             regularizer.check_stats(stats)
         return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes,
-                                     stats)
+                                     stats, workers, self.split_halo_share)
 
 
 def resolve_engine(name: str, device: torch.device | str) -> Engine:

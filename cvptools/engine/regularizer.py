@@ -12,6 +12,10 @@ computes up to float rounding:
   (:mod:`cvptools.engine.rowstream`), for volumes above the chunk budget: each layer after
   the stride-2 stage keeps the input rows it still needs and convolves them with the next
   chunk, so no work is repeated and every buffer is a chunk;
+- **split** (``regularize_folded(..., workers=)``): either of the two above on windows of
+  the volume, one per single-threaded worker (:mod:`cvptools.engine.workers`), each with a
+  halo of the network's receptive radius, so the windows are independent and a core shared
+  with another process slows only its own window;
 - **per-volume statistics** (:func:`regularize_volume_stats`): every BatchNorm normalises
   with the statistics of its input over one sample's volume, as a training-mode BatchNorm on
   a batch of one (the running averages neither used nor changed).
@@ -26,6 +30,8 @@ from torch import nn
 
 from cvptools.engine import fastconv as fc
 from cvptools.engine import rowstream as rs
+from cvptools.engine import tiling
+from cvptools.engine.workers import SingleThreadWorkers
 from cvptools.layers.regularization import BatchNormStats, CostRegularization3D
 
 __all__ = [
@@ -36,6 +42,7 @@ __all__ = [
     "regularize_folded",
     "regularize_streamed",
     "regularize_volume_stats",
+    "split_windows",
     "stream_rows",
 ]
 
@@ -158,6 +165,7 @@ def _layout(channels_last: bool) -> torch.memory_format:
 def regularize_folded(
     net: CostRegularization3D, cost: torch.Tensor, channels_last: bool = True,
     chunk_bytes: int | None = None, stats: BatchNormStats | None = None,
+    workers: SingleThreadWorkers | None = None, split_halo_share: float | None = None,
 ) -> torch.Tensor:
     """Eval-mode logits of ``net`` (:func:`can_run_fast`) with BatchNorm folded.
 
@@ -170,18 +178,73 @@ def regularize_folded(
             (:func:`regularize_streamed`); None runs whole volumes.
         stats: fixed BatchNorm statistics to fold instead of the running ones
             (``net(cost, stats)``).
+        workers: with ``split_halo_share``, split the volume into one window of rows or
+            columns per worker (:func:`split_windows`), each run (whole or streamed, with
+            ``chunk_bytes / workers.n`` a chunk) on whichever worker is free.
+        split_halo_share: split only when the windows' halos add at most this share of the
+            voxels; None never splits.
 
     Returns:
-        ``(B, M, H, W)`` logits in the autocast dtype (else ``cost``'s), contiguous.
+        ``(B, M, H, W)`` logits in the autocast dtype (else ``cost``'s), contiguous; the same
+        split or not.
     """
     dtype = fc.autocast_dtype(cost)
     fmt = _layout(channels_last)
     p = folded_params(net, dtype, fmt, stats)
-    rows = None if chunk_bytes is None else stream_rows(net, cost.shape, dtype, chunk_bytes)
-    if rows is None:
-        ops = _FoldedOps(p, net.HEAD)
-        return net.run(ops, [cost.to(dtype).contiguous(memory_format=fmt)]).contiguous()
-    return regularize_streamed(net, p, cost, rows, dtype, fmt)
+    pieces = split_windows(net, cost.shape, workers.n if workers else 1, split_halo_share)
+    budget = chunk_bytes if chunk_bytes is None or pieces is None else chunk_bytes // workers.n
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        rows = None if budget is None else stream_rows(net, x.shape, dtype, budget)
+        if rows is None:
+            ops = _FoldedOps(p, net.HEAD)
+            return net.run(ops, [x.to(dtype).contiguous(memory_format=fmt)]).contiguous()
+        return regularize_streamed(net, p, x, rows, dtype, fmt)
+
+    if pieces is None:
+        return run(cost)
+    B, _, M, H, W = cost.shape
+    out = torch.empty(B, M, H, W, dtype=dtype, device=cost.device)
+
+    def piece(window: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]) -> None:
+        (y0, y1, ya, yb), (x0, x1, xa, xb) = window
+        z = run(cost[..., y0:y1, x0:x1])
+        out[..., ya:yb, xa:xb] = z[..., ya - y0:yb - y0, xa - x0:xb - x0]
+
+    workers.map(piece, pieces)
+    return out
+
+
+def split_windows(
+    net: CostRegularization3D, shape: torch.Size | tuple[int, ...], pieces: int,
+    max_halo_share: float | None,
+) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] | None:
+    """Windows that split a cost volume into ``pieces`` independent parts.
+
+    Each window extends its core by the network's receptive radius (rounded up to even) with
+    even offsets, so its logits equal the whole volume's in the core
+    (:func:`~cvptools.engine.tiling.plan_split`, the grid processing the fewest voxels).
+
+    Args:
+        net: the regulariser (its receptive radius).
+        shape: the cost volume's ``(B, C, M, H, W)``.
+        pieces: the number of windows.
+        max_halo_share: the most extra voxels the halos may add, as a share of the volume's;
+            None never splits.
+
+    Returns:
+        ``((y0, y1, y_start, y_end), (x0, x1, x_start, x_end))`` per window (rows and
+        columns of the window, then of its core), or None: no split (``pieces < 2``,
+        ``max_halo_share`` None, or halos above it).
+    """
+    if pieces < 2 or max_halo_share is None:
+        return None
+    H, W = shape[-2:]
+    halo = net.RECEPTIVE_RADIUS + net.RECEPTIVE_RADIUS % 2
+    ys, xs, share = tiling.plan_split(H, W, pieces, halo, align=2)
+    if share > max_halo_share or len(ys) * len(xs) < 2:
+        return None
+    return [(ty, tx) for ty in ys for tx in xs]
 
 
 # ----------------------------------------------------------------------------- streaming

@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import math
 
-__all__ = ["plan_tiles", "windows"]
+__all__ = ["plan_split", "plan_tiles", "windows"]
 
 
 def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int, int, int]]:
@@ -71,3 +71,41 @@ def plan_tiles(
     if best is None:  # the budget is below any window: halo-sized cores (memory first)
         best = (min(height, up(max(halo, 1))), min(width, up(max(halo, 1))))
     return best
+
+
+def plan_split(
+    height: int, width: int, pieces: int, halo: int, align: int = 1
+) -> tuple[list[tuple[int, int, int, int]], list[tuple[int, int, int, int]], float]:
+    """The grid of ``pieces`` windows (``ny * nx == pieces``) that processes the fewest pixels.
+
+    Args:
+        height, width: the input's size.
+        pieces: the number of windows, >= 1.
+        halo: pixels added to each side of a core (clipped to the input).
+        align: window offsets are multiples of this.
+
+    Returns:
+        ``(ys, xs, overhead)``: the row and column windows of :func:`windows` (the pieces are
+        their product) and the share of extra pixels the halos add (0 for one piece).
+    """
+    def core(n: int, parts: int) -> int:  # ceil(n / parts), rounded up to the alignment
+        c = -(-n // parts)
+        return -(-c // align) * align
+
+    best = None
+    for ny in range(1, pieces + 1):
+        if pieces % ny:
+            continue
+        nx = pieces // ny
+        ch, cw = core(height, ny), core(width, nx)
+        ys, xs = windows(height, ch, halo, align), windows(width, cw, halo, align)
+        if len(ys) != ny or len(xs) != nx:
+            continue
+        area = sum(hi - lo for lo, hi, _, _ in ys) * sum(hi - lo for lo, hi, _, _ in xs)
+        if best is None or area < best[2]:
+            best = (ys, xs, area)
+    if best is None:
+        ys, xs = windows(height, height, halo, align), windows(width, width, halo, align)
+        return ys, xs, 0.0
+    ys, xs, area = best
+    return ys, xs, area / (height * width) - 1.0

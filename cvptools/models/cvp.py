@@ -22,7 +22,7 @@ from cvptools._validation import (
     check_shape,
     check_tensor,
 )
-from cvptools.engine import Engine, resolve_engine
+from cvptools.engine import Engine, SingleThreadWorkers, resolve_engine
 from cvptools.engine.precision import resolve_precision
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.epipolar import SearchRange
@@ -179,7 +179,7 @@ class CVPMVSNet(nn.Module):
 
     def _features(
         self, engine: Engine, images: torch.Tensor, low_precision: bool,
-        beside_volume: bool = False,
+        beside_volume: bool = False, workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         """``(B, V, 3, h, w)`` -> float32 (float64 for float64 images) ``(B, V, F, h, w)``,
         channels-last per view (the layout the warping reads fastest)."""
@@ -187,12 +187,13 @@ class CVPMVSNet(nn.Module):
         with self._autocast(images.device, low_precision):
             f = engine.features(
                 self.feature_net, images.flatten(0, 1), memory_format=torch.channels_last,
-                beside_volume=beside_volume,
+                beside_volume=beside_volume, workers=workers,
             )
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(
-        self, engine: Engine, cost: torch.Tensor, low_precision: bool, step: int = 0
+        self, engine: Engine, cost: torch.Tensor, low_precision: bool, step: int = 0,
+        workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume of pyramid step ``step`` (0 = coarsest).
         In eval mode, with ``norm_stats="volume"`` every BatchNorm uses each sample's own
@@ -202,7 +203,7 @@ class CVPMVSNet(nn.Module):
         stats = self.level_stats.level(step) if norm == "level" else None
         with self._autocast(cost.device, low_precision):
             logits = engine.regularize(self.regularizer, cost, volume_stats=norm == "volume",
-                                       stats=stats)
+                                       stats=stats, workers=workers)
         return logits.to(_work_dtype(cost))
 
     def _residual_hypotheses(
@@ -368,7 +369,8 @@ class CVPMVSNet(nn.Module):
         fp32_levels = min(BF16_FLOAT32_LEVELS, levels - 1)  # only matters for bf16
         per_level: dict[int, tuple] = {}
         depth = None
-        # One pool of workers for the levels' independent blocks (cost volume, selection).
+        # One pool of workers for the whole forward (feature tiles, cost volume, regulariser
+        # windows, selection): each worker thread holds its own heap arena.
         with engine.worker_pool() as workers:
             run_blocks = None if workers is None else workers.map
             for level in range(levels - 1, -1, -1):
@@ -382,11 +384,11 @@ class CVPMVSNet(nn.Module):
                 # are made when the cost volume reads them, so memory is flat in V.
                 keep = min(V - 1, cfg.selection_views) if select else 0
                 if grad:
-                    feats = self._features(engine, x, lp)
+                    feats = self._features(engine, x, lp, workers=workers)
                     src_f = feats[:, 1:]
                 else:
-                    feats = self._features(engine, x[:, :1 + keep], lp)
-                    src_f = self._view_features(engine, x, lp, feats[:, 1:])
+                    feats = self._features(engine, x[:, :1 + keep], lp, workers=workers)
+                    src_f = self._view_features(engine, x, lp, feats[:, 1:], workers)
                 ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
                 if depth is None:
                     hyp = coarse_planes(
@@ -412,7 +414,8 @@ class CVPMVSNet(nn.Module):
                 del x, src_f, feats
                 if not passes:
                     del ref_f, kept_f
-                logits = self._regularize(engine, cost, lp, step=levels - 1 - level)
+                logits = self._regularize(engine, cost, lp, step=levels - 1 - level,
+                                          workers=workers)
                 del cost
                 depth, conf, prob = soft_argmax_depth(logits, hyp, cfg.confidence_window)
                 if level == levels - 1 and not self.training and not is_tracing():
@@ -440,7 +443,8 @@ class CVPMVSNet(nn.Module):
         return out
 
     def _view_features(
-        self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor
+        self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor,
+        workers: SingleThreadWorkers | None = None,
     ) -> Iterable[torch.Tensor]:
         """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)``: those of the
         first ``K`` sources from ``made`` ``(B, K, F, h, w)``, the others made when read, beside
@@ -449,7 +453,8 @@ class CVPMVSNet(nn.Module):
             yield made[:, i]
         for i in range(1 + made.shape[1], images.shape[1]):
             engine.before_volume()  # the previous view's freed temporaries go back first
-            yield self._features(engine, images[:, i:i + 1], low_precision, True)[:, 0]
+            yield self._features(engine, images[:, i:i + 1], low_precision, True,
+                                 workers)[:, 0]
 
     # ------------------------------------------------------------------ weights
     def save(self, path: str | Path, **extra) -> None:

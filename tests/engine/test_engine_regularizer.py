@@ -4,6 +4,7 @@ what the plain module computes."""
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
@@ -12,6 +13,8 @@ from engine_nets import plain, regularizer
 import cvptools.engine.regularizer as reg
 from cvptools.engine import FastEngine, PlainEngine
 from cvptools.engine import fastconv as fc
+from cvptools.engine import workers as wk
+from cvptools.engine.tiling import plan_split
 from cvptools.layers import CostRegularization3D, FeatureNet
 
 
@@ -246,3 +249,98 @@ def test_channel_stats_match_float64_var_mean(fmt, monkeypatch):
     assert mean.dtype == var.dtype == torch.float32
     torch.testing.assert_close(mean.double(), mean_t, rtol=1e-6, atol=0)
     torch.testing.assert_close(var.double(), var_t, rtol=1e-4, atol=0)
+
+
+# ----------------------------------------------------------------------------- split
+needs_workers = pytest.mark.skipif(not wk.worker_support()[0],
+                                   reason=f"no single-threaded workers: {wk.worker_support()[1]}")
+
+
+def _span(n: int, parts: int, halo: int) -> int:
+    """Pixels along one axis of ``parts`` equal even cores, each grown by ``halo`` to even
+    offsets and clipped: counted pixel by pixel."""
+    core = 2 * math.ceil(math.ceil(n / parts) / 2)
+    total = 0
+    for start in range(0, n, core):
+        lo = max(0, start - halo) // 2 * 2
+        hi = min(n, 2 * math.ceil((min(n, start + core) + halo) / 2))
+        total += sum(1 for _ in range(lo, hi))
+    return total
+
+
+def test_plan_split_picks_the_grid_with_the_fewest_pixels():
+    """Against a brute force over every ``ny x nx`` factorisation: the windows' cores
+    partition the image, offsets are aligned, each halo covers its side, and the overhead is
+    the halos' share."""
+    for H, W, pieces, halo in [(480, 640, 2, 18), (480, 640, 4, 18), (1184, 1600, 6, 18),
+                               (640, 100, 4, 18), (60, 80, 2, 18), (30, 30, 9, 2)]:
+        ys, xs, share = plan_split(H, W, pieces, halo, align=2)
+        assert len(ys) * len(xs) == pieces
+        for wins, n in ((ys, H), (xs, W)):
+            assert [w[2] for w in wins] == [0] + [w[3] for w in wins[:-1]] and wins[-1][3] == n
+            for lo, hi, start, end in wins:
+                assert lo % 2 == 0 and (hi % 2 == 0 or hi == n)
+                assert lo <= max(0, start - halo) and hi >= min(n, end + halo)
+        area = sum(w[1] - w[0] for w in ys) * sum(w[1] - w[0] for w in xs)
+        assert share == pytest.approx(area / (H * W) - 1)
+        best = min(_span(H, ny, halo) * _span(W, pieces // ny, halo)
+                   for ny in range(1, pieces + 1) if pieces % ny == 0)
+        assert area == best
+    assert plan_split(480, 640, 2, 18, 2)[2] == pytest.approx(2 * 18 / 640)  # 1 x 2 columns
+    ys, xs, share = plan_split(480, 640, 1, 18, 2)
+    assert ys == [(0, 480, 0, 480)] and xs == [(0, 640, 0, 640)] and share == 0
+
+
+def test_split_windows_follow_the_halo_bound():
+    net = CostRegularization3D()
+    assert reg.split_windows(net, (1, 16, 8, 480, 640), 2, 0.12) == [
+        ((0, 480, 0, 480), (0, 338, 0, 320)), ((0, 480, 0, 480), (302, 640, 320, 640))]
+    assert reg.split_windows(net, (1, 16, 8, 480, 640), 2, 0.05) is None  # 5.6% of halos
+    assert reg.split_windows(net, (1, 16, 8, 480, 640), 2, None) is None
+    assert reg.split_windows(net, (1, 16, 8, 480, 640), 1, 1.0) is None
+    assert reg.split_windows(net, (1, 16, 96, 60, 80), 2, 0.12) is None  # 45% of halos
+    assert len(reg.split_windows(net, (1, 16, 8, 240, 320), 2, 0.12)) == 2  # 11%
+
+
+@needs_workers
+@pytest.mark.parametrize("workers", [2, 3])
+@pytest.mark.parametrize("chunk_rows", [None, 8])
+def test_regularizer_split_over_workers_equals_the_plain_network(workers, chunk_rows):
+    """Windows with the receptive radius as halo reproduce the whole volume's float64 logits
+    (whole windows, or each streamed in chunks); a halo 4 px short does not."""
+    net = regularizer(5, torch.float64)
+    x = torch.randn(1, 16, 4, 46, 84, dtype=torch.float64)
+    want = plain(net, x)
+    scale = float(want.abs().max())
+    chunk = None if chunk_rows is None else (chunk_rows + 6) * 4 * 84 * 16 * 8
+    windows_seen = []
+    inner = reg.split_windows
+
+    def spy(*args):
+        out = inner(*args)
+        windows_seen.append(out)
+        return out
+
+    engine = FastEngine(split_halo_share=10.0, chunk_bytes=chunk)
+    with torch.no_grad(), wk.SingleThreadWorkers(workers) as pool:
+        try:
+            reg.split_windows = spy
+            got = engine.regularize(net, x, workers=pool)
+        finally:
+            reg.split_windows = inner
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
+        assert windows_seen and len(windows_seen[0]) == workers
+        # The same split with a halo too small for the network changes the logits.
+        short = copy.deepcopy(net)
+        short.RECEPTIVE_RADIUS = net.RECEPTIVE_RADIUS - 4
+        wrong = reg.regularize_folded(short, x, chunk_bytes=chunk, workers=pool,
+                                      split_halo_share=10.0)
+    assert float((wrong - want).abs().max()) > 1e-6 * scale
+
+
+def test_split_halo_share_is_checked():
+    for bad in (-0.1, "0.1", True):
+        with pytest.raises(ValueError, match="split_halo_share"):
+            FastEngine(split_halo_share=bad)
+    FastEngine(split_halo_share=None)
+    FastEngine(split_halo_share=0)

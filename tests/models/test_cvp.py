@@ -8,6 +8,7 @@ import pytest
 import torch
 from cvp_scenes import calibrate, plane_sample
 
+from cvptools.engine.workers import worker_support
 from cvptools.losses import multilevel_depth_loss
 from cvptools.models import CVPConfig, CVPMVSNet
 from cvptools.models.config import BF16_FLOAT32_LEVELS
@@ -196,3 +197,36 @@ def test_save_load_round_trip(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="junk.pt"):
         CVPMVSNet.load(tmp_path / "junk.pt")
+
+
+@pytest.mark.skipif(not worker_support()[0], reason=f"no workers: {worker_support()[1]}")
+def test_a_forward_on_workers_equals_the_forward_without(monkeypatch):
+    """Feature tiles, cost-volume rows, selection blocks and regulariser windows all on the
+    single-threaded workers (the split forced at this small size): the same depth and
+    confidence as with no workers."""
+    import cvptools.engine.regularizer as reg
+    import cvptools.models.cvp as cvp
+    from cvptools.engine import FastEngine
+
+    s = plane_sample(views=4, height=48, width=64)
+    torch.manual_seed(0)
+    net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, upsampling="select")).eval()
+    engine = {}
+    monkeypatch.setattr(cvp, "resolve_engine", lambda name, device: engine["now"])
+    splits = []
+    inner = reg.split_windows
+
+    def spy(*args):
+        splits.append(inner(*args))
+        return splits[-1]
+
+    monkeypatch.setattr(reg, "split_windows", spy)
+    with torch.no_grad():
+        engine["now"] = FastEngine(workers=None, tile_pixels=600)
+        want = net(*_args(s))
+        assert splits and all(w is None for w in splits)
+        engine["now"] = FastEngine(workers=2, tile_pixels=600, split_halo_share=10.0)
+        got = net(*_args(s))
+    assert len(splits[-1]) == 2  # the finest level's volume ran as two windows
+    torch.testing.assert_close(got.depth, want.depth, rtol=0, atol=1e-4)
+    torch.testing.assert_close(got.confidence, want.confidence, rtol=0, atol=1e-5)

@@ -205,9 +205,9 @@ def test_bundled_weights_run_the_folded_streamable_path(monkeypatch, scene):
     calls = []
     real = reg.regularize_folded
 
-    def folded(net_, cost, channels_last=True, chunk_bytes=None, stats=None):
+    def folded(net_, cost, channels_last=True, chunk_bytes=None, stats=None, *args):
         calls.append(stats is not None)
-        return real(net_, cost, channels_last, chunk_bytes, stats)
+        return real(net_, cost, channels_last, chunk_bytes, stats, *args)
 
     monkeypatch.setattr(reg, "regularize_folded", folded)
     monkeypatch.setattr(reg, "regularize_volume_stats",
