@@ -9,7 +9,6 @@ neighbours as candidates and keeps, per pixel, the one the features match best.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 
 import torch
@@ -89,11 +88,11 @@ def select_depth_candidates(
             used).
         score_all: score every pixel instead of gathering the flagged ones; None: while a
             graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`).
-        run_blocks: how each source view's blocks of gathered pixels are scored
-            (:data:`~cvptools.layers.cost_volume.BlockRunner`, called with each block's
-            first pixel; each block writes its own scores). None scores them one after
-            another in the calling thread. The result is the same. (Not used with
-            ``score_all``.)
+        run_blocks: how the blocks of gathered pixels are scored
+            (:data:`~cvptools.layers.cost_volume.BlockRunner`, called once with the indices
+            of every source view's blocks; each block writes its own scores). None scores
+            them one after another in the calling thread. The result is the same. (Not used
+            with ``score_all``.)
 
     Returns:
         ``(B, H, W)`` depth.
@@ -317,17 +316,22 @@ def _best_views_cost(
     per_view = torch.empty(B, len(views), K, P, device=depth.device)
     chunk = max(1, SCORE_CHUNK_SAMPLES // max(1, B * K))
 
-    def block(p0: int, i: int, feat: torch.Tensor, rays: torch.Tensor, b: torch.Tensor) -> None:
+    rays = [reference_rays(ref, srcs.view(i), depth.dtype, at, normalized=True)
+            for i in range(len(views))]
+    # Every view's blocks at once: one wait for the workers, and blocks enough to share.
+    blocks = [(i, p0) for i in range(len(views)) for p0 in range(0, P, chunk)]
+
+    def block(k: int) -> None:
+        i, p0 = blocks[k]
         p1 = min(P, p0 + chunk)  # the gathered pixels as one row: (B, K, 1, p) depths
-        warped, valid = sample_along_rays(feat, rays[:, None, p0:p1], b, depth[:, :, None, p0:p1])
+        r, b = rays[i]
+        warped, valid = sample_along_rays(views[i], r[:, None, p0:p1], b,
+                                          depth[:, :, None, p0:p1])
         warped = warped[:, :, :, 0].float()  # (B, C, K, p)
         score = (warped - ref_f[:, :, None, p0:p1]).square_().mean(1)
         per_view[:, i, :, p0:p1] = score.masked_fill_(~valid[:, :, 0], float("inf"))
 
-    for i, feat in enumerate(views):
-        rays, b = reference_rays(ref, srcs.view(i), depth.dtype, at, normalized=True)
-        view = functools.partial(block, i=i, feat=feat, rays=rays, b=b)
-        for_each_block(view, range(0, P, chunk), run_blocks)  # disjoint scores
+    for_each_block(block, range(len(blocks)), run_blocks)  # disjoint scores
     kept = min(best_views, len(views))
     return per_view.topk(kept, dim=1, largest=False).values.mean(1)  # (B, K, P)
 

@@ -207,8 +207,9 @@ def test_chosen_depth_carries_its_gradient():
 
 
 def test_scoring_blocks_in_any_order_or_on_workers_give_the_same_choice(monkeypatch):
-    """``run_blocks`` gets every block of gathered pixels of each source view; blocks scored
-    backwards, or on single-threaded workers, give the serial (brute-force) choice."""
+    """``run_blocks`` gets every block of gathered pixels of all source views in one call;
+    blocks scored backwards, or on single-threaded workers, give the serial (brute-force)
+    choice."""
     import cvptools.layers.candidates as cd
     from cvptools.engine.workers import SingleThreadWorkers, worker_support
 
@@ -226,7 +227,7 @@ def test_scoring_blocks_in_any_order_or_on_workers_give_the_same_choice(monkeypa
             fn(p0)
 
     got = select_depth_candidates(*args, run_blocks=backwards)
-    assert len(calls) == 4 and all(c == calls[0] and len(c) > 2 for c in calls)  # 4 views
+    assert len(calls) == 1 and len(calls[0]) % 4 == 0 and len(calls[0]) > 8  # 4 views
     assert torch.equal(got, serial) and (got != up).any()
     torch.testing.assert_close(serial, _brute_force(up, coarse, feats, ref, srcs, span, 2, 3,
                                                     0.8, 0.5, 2), rtol=0, atol=1e-12)
