@@ -1,4 +1,5 @@
-"""Spatial tiles with a halo for the fast engine's feature network.
+"""Spatial windows with a halo: the fast engine's feature-network tiles and the
+regulariser's split over workers.
 
 Convolutions are local: a tile computed with a halo at least the receptive-field radius of
 the network gives exactly the untiled result in its core (tiles touching the image border see
@@ -86,8 +87,15 @@ def plan_split(
 
     Returns:
         ``(ys, xs, overhead)``: the row and column windows of :func:`windows` (the pieces are
-        their product) and the share of extra pixels the halos add (0 for one piece).
+        their product) and the share of extra pixels the halos add; one whole window and
+        0 when ``pieces`` is 1 or no grid of that many windows fits the input.
+
+    Raises:
+        ValueError: ``pieces < 1``.
     """
+    if pieces < 1:
+        raise ValueError(f"pieces must be >= 1, got {pieces}")
+
     def core(n: int, parts: int) -> int:  # ceil(n / parts), rounded up to the alignment
         c = -(-n // parts)
         return -(-c // align) * align

@@ -289,6 +289,10 @@ def test_plan_split_picks_the_grid_with_the_fewest_pixels():
     assert plan_split(480, 640, 2, 18, 2)[2] == pytest.approx(2 * 18 / 640)  # 1 x 2 columns
     ys, xs, share = plan_split(480, 640, 1, 18, 2)
     assert ys == [(0, 480, 0, 480)] and xs == [(0, 640, 0, 640)] and share == 0
+    # No grid of 9 even windows fits 4 x 4 pixels: one whole window.
+    assert plan_split(4, 4, 9, 2, 2) == ([(0, 4, 0, 4)], [(0, 4, 0, 4)], 0.0)
+    with pytest.raises(ValueError, match="pieces"):
+        plan_split(8, 8, 0, 2)
 
 
 def test_split_windows_follow_the_halo_bound():

@@ -106,4 +106,3 @@ def test_resolve_workers_follows_the_callers_threads_and_checks_its_argument(mon
         FastEngine(workers=2).features(net, torch.rand(1, 3, 8, 8))
     with torch.no_grad():  # the default runs without workers there
         FastEngine().features(net, torch.rand(1, 3, 8, 8))
-
