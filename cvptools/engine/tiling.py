@@ -14,6 +14,10 @@ import math
 __all__ = ["plan_split", "plan_tiles", "windows"]
 
 
+def _round_up(v: int, align: int) -> int:
+    return -(-v // align) * align
+
+
 def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int, int, int]]:
     """Tiles of ``range(n)``: ``(lo, hi, start, end)`` = input window and its exact core.
 
@@ -25,7 +29,7 @@ def windows(n: int, core: int, halo: int, align: int = 1) -> list[tuple[int, int
     for start in range(0, n, core):
         end = min(start + core, n)
         lo = max(0, (start - halo) // align * align)
-        hi = min(n, -(-(end + halo) // align) * align)
+        hi = min(n, _round_up(end + halo, align))
         out.append((lo, hi, start, end))
     return out
 
@@ -46,8 +50,7 @@ def plan_tiles(
     if budget is None or depth * height * width <= budget:
         return None
 
-    def up(v: int) -> int:
-        return -(-v // align) * align
+    up = functools.partial(_round_up, align=align)
 
     best, best_cost, last_ch = None, math.inf, None
     for ny in range(1, height // align + 1):
@@ -96,16 +99,12 @@ def plan_split(
     if pieces < 1:
         raise ValueError(f"pieces must be >= 1, got {pieces}")
 
-    def core(n: int, parts: int) -> int:  # ceil(n / parts), rounded up to the alignment
-        c = -(-n // parts)
-        return -(-c // align) * align
-
     best = None
     for ny in range(1, pieces + 1):
         if pieces % ny:
             continue
         nx = pieces // ny
-        ch, cw = core(height, ny), core(width, nx)
+        ch, cw = _round_up(-(-height // ny), align), _round_up(-(-width // nx), align)
         ys, xs = windows(height, ch, halo, align), windows(width, cw, halo, align)
         if len(ys) != ny or len(xs) != nx:
             continue
