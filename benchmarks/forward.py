@@ -274,6 +274,77 @@ def _same_shape_stack(torch, net, width: int, height: int, views: int, levels: i
     return {"same_shape_stack_s": statistics.median(times)}
 
 
+#: What ``--phases`` times: (module, attribute, phase). The model calls each through its
+#: engine or its module's globals, so wrapping the attribute times every call of a forward.
+PHASE_TARGETS = (
+    ("cvptools.engine.engines", "FastEngine.features", "features"),
+    ("cvptools.engine.engines", "PlainEngine.features", "features"),
+    ("cvptools.engine.engines", "FastEngine.regularize", "regulariser"),
+    ("cvptools.engine.engines", "PlainEngine.regularize", "regulariser"),
+    ("cvptools.models.cvp", "variance_cost_volume", "cost volume"),
+    ("cvptools.models.cvp", "select_depth_candidates", "depth selection"),
+    ("cvptools.layers.hypotheses", "ResidualHypotheses.forward", "residual ranges"),
+)
+
+
+@contextlib.contextmanager
+def phase_timer(targets=PHASE_TARGETS, clock=time.perf_counter):
+    """Wall seconds per phase of what runs inside, each call's own time only: a phase called
+    inside another (a source view's features made while the cost volume reads them) counts
+    to itself, not to its caller. ``targets``: (module name or object, dotted attribute,
+    phase); attributes a tree lacks are skipped. Yields the dict it fills."""
+    import importlib
+
+    spent: dict[str, float] = {}
+    stack: list[str] = []
+    undo = []
+
+    def timed(inner, phase):
+        def call(*a, **k):
+            stack.append(phase)
+            t = clock()
+            try:
+                return inner(*a, **k)
+            finally:
+                dt = clock() - t
+                stack.pop()
+                spent[phase] = spent.get(phase, 0.0) + dt
+                if stack:
+                    spent[stack[-1]] -= dt
+        return call
+
+    try:
+        for mod, attr, phase in targets:
+            try:
+                obj = importlib.import_module(mod) if isinstance(mod, str) else mod
+                *path, name = attr.split(".")
+                for part in path:
+                    obj = getattr(obj, part)
+                inner = getattr(obj, name)
+            except (ImportError, AttributeError):
+                continue
+            undo.append((obj, name, vars(obj).get(name)))
+            setattr(obj, name, timed(inner, phase))
+            spent.setdefault(phase, 0.0)
+        yield spent
+    finally:
+        for obj, name, own in reversed(undo):
+            if own is None:  # inherited: drop the override
+                delattr(obj, name)
+            else:
+                setattr(obj, name, own)
+
+
+def conv_ceiling(total_s: float, phases: dict[str, float], flops: dict[str, int],
+                 gflops: float) -> float:
+    """Seconds a forward would take if its feature network and regulariser phases were their
+    convolutions alone at ``gflops`` (the bare stack's throughput) and every other phase took
+    what it took (``total_s`` minus those two phases): a bound on what faster convolutions
+    can give."""
+    rest = total_s - phases.get("features", 0.0) - phases.get("regulariser", 0.0)
+    return rest + (flops["feature"] + flops["regularizer"]) / (gflops * 1e9)
+
+
 def accuracy_worker(spec: dict) -> dict:
     """bf16 vs fp32 depth of the same calibrated weights, in units of the finest spacing."""
     import torch
@@ -358,15 +429,20 @@ def worker(spec: dict) -> dict:
         computes = net.config.precision
     inputs = scene(width, height, views)
     times, cpu = [], []
+    phases = {}
     with torch.inference_mode():
         out = None
         for i in range(spec["repeats"] + 1):  # the first run warms up
             out = None  # a pipeline writes and drops each output before the next view
-            t, c = time.perf_counter(), time.process_time()
-            out = net(*inputs)
-            if i:
-                times.append(time.perf_counter() - t)
-                cpu.append(time.process_time() - c)
+            timer = phase_timer() if i and spec.get("phases") else contextlib.nullcontext({})
+            with timer as spent:
+                t, c = time.perf_counter(), time.process_time()
+                out = net(*inputs)
+                if i:
+                    times.append(time.perf_counter() - t)
+                    cpu.append(time.process_time() - c)
+            for k, v in spent.items():
+                phases.setdefault(k, []).append(v)
     rss = _peak_rss_gib()
     res = {
         "case": spec["case"],
@@ -383,6 +459,8 @@ def worker(spec: dict) -> dict:
         "threads": torch.get_num_threads(),
     }
     res["gflops"] = res["flops"]["total"] / res["median_s"] / 1e9
+    if phases:  # per phase the median over the timed forwards; "other": the rest of the median
+        res["phases"] = {k: statistics.median(v) for k, v in phases.items()}
     cl = True if spec["channels_last"] is None else spec["channels_last"]  # the engine's default
     res["computes"] = computes
     res.update(_bare_stack(torch, computes, cl, max(3, spec["repeats"])))
@@ -422,7 +500,7 @@ def run_case(case, precision, args, src=None, mode="time", busy: int = 0) -> dic
     spec = {"case": case, "precision": precision, "repeats": args.repeats,
             "threads": args.threads, "channels_last": args.channels_last, "mode": mode,
             "allocator": args.allocator, "engine": args.engine, "weights": args.weights,
-            "busy": busy}
+            "busy": busy, "phases": getattr(args, "phases", False) and mode == "time"}
     with busy_processes(busy):
         return _run_worker(case, precision, spec, src)
 
@@ -471,8 +549,31 @@ def _pool(runs: list[dict]) -> dict:
     if all("same_shape_stack_s" in r for r in runs):
         out["same_shape_stack_s"] = statistics.median(r["same_shape_stack_s"] for r in runs)
         out["of_same_shape_stack"] = out["same_shape_stack_s"] / out["median_s"]
+    if all("phases" in r for r in runs):
+        out["phases"] = {k: statistics.median(r["phases"].get(k, 0.0) for r in runs)
+                         for k in runs[0]["phases"]}
     out["rounds"] = len(runs)
     return out
+
+
+def phase_rows(r: dict, released: dict | None = None) -> list[str]:
+    """Markdown rows of one result's ``phases`` (seconds, share of the forward, conv
+    GFLOP/s of the two conv phases, the rest as "other") and its :func:`conv_ceiling`, with
+    the speed-up that ceiling would give against the released-equivalent of the same run."""
+    ph, total, fl = r["phases"], r["median_s"], r["flops"]
+    conv = {"features": fl["feature"], "regulariser": fl["regularizer"]}
+    rows = []
+    for name, sec in [*ph.items(), ("other", total - sum(ph.values())), ("total", total)]:
+        f = conv.get(name, fl["total"] if name == "total" else None)
+        rows.append(f"| {r['case']} | {name} | {sec:.2f} | {100 * sec / total:.0f}% | "
+                    + (f"{f / 1e9:.0f} | {f / sec / 1e9:.0f} |" if f and sec > 0 else "- | - |"))
+    ceiling = conv_ceiling(total, ph, fl, r["stack_gflops"])
+    best = "-" if released is None else f"{released['ratio'] * total / ceiling:.2f}x"
+    rows.append(f"| {r['case']} | ceiling: both conv phases at the bare stack's "
+                f"{r['stack_gflops']:.0f} GFLOP/s, the rest as measured | {ceiling:.2f} | "
+                f"{100 * ceiling / total:.0f}% | speed-up against the released-equivalent: "
+                f"{best} | |")
+    return rows
 
 
 def _fmt_row(r, base=None) -> str:
@@ -617,6 +718,10 @@ def main(argv=None) -> int:
                         "many times per case (a fresh worker of --repeats forwards each); "
                         "times are pooled. The host's speed drifts over minutes, so "
                         "alternating is what makes the ratio fair")
+    p.add_argument("--phases", action="store_true",
+                   help="time the forward's phases (features, cost volume, regulariser, depth "
+                        "selection, residual ranges) and print the time the forward would "
+                        "take with every convolution at the bare stack's throughput")
     p.add_argument("--no-accuracy", action="store_true",
                    help="skip the bf16-vs-fp32 depth comparison (a separate process with "
                         "calibrated random weights: one fp32 and one bf16 forward)")
@@ -716,6 +821,18 @@ def main(argv=None) -> int:
             print(f"| {a['case']} | {a['precision']} | {a['ours_s']:.2f} | "
                   f"{a['equivalent_s']:.2f} | {rounds} | {a['ratio']:.2f}x | "
                   f"{a['rss_ratio']:.2f}x | {a['at_released_speed_s']:.2f} |")
+    timed = [r for r in results if "phases" in r]
+    if timed:
+        print()
+        print("| case | phase | s | share | conv GFLOP | GFLOP/s |")
+        print("|---|---|---|---|---|---|")
+        for r in timed:
+            a = next((a for a in released if a["case"] == r["case"]
+                      and a["precision"] == r["precision"]), None)
+            for row in phase_rows(r, a):
+                print(row)
+            r["ceiling_s"] = conv_ceiling(r["median_s"], r["phases"], r["flops"],
+                                          r["stack_gflops"])
     if slowdowns:
         print()
         print(f"| case | precision | quiet s | with {args.busy} busy s | slowdown "

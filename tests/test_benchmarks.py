@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import types
 from pathlib import Path
 
 import torch
@@ -123,3 +124,54 @@ def test_compare_heldout_pools_by_pixels_and_bootstraps_the_error_ratio(tmp_path
     out = capsys.readouterr().out
     assert "  2   2.667" in out and " 0.5000" in out
     assert "2.5% 0.5000, median 0.5000, 97.5% 0.5000; share above 1.02: 0.0000" in out
+
+
+def test_phase_timer_counts_each_phase_once_and_a_nested_call_to_its_own_phase():
+    """``--phases``: a phase called inside another counts to itself only, every wrapped
+    attribute is put back afterwards (an inherited method's override removed), and an
+    attribute the tree lacks is skipped."""
+    forward = _forward_module()
+    now = [0.0]
+
+    def advance(dt):
+        now[0] += dt
+
+    class Base:
+        def step(self):
+            advance(5.0)
+
+    class Child(Base):
+        pass
+
+    ns = types.SimpleNamespace(Child=Child)
+    ns.inner = lambda: advance(2.0)
+
+    def outer():
+        advance(1.0)
+        ns.inner()
+        advance(3.0)
+
+    ns.outer = outer
+    inner = ns.inner
+    targets = [(ns, "inner", "a"), (ns, "outer", "b"), (ns, "Child.step", "c"),
+               (ns, "missing", "d"), ("no_such_module_here", "f", "e")]
+    with forward.phase_timer(targets, clock=lambda: now[0]) as spent:
+        ns.outer()
+        ns.inner()
+        Child().step()
+    assert spent == {"a": 4.0, "b": 4.0, "c": 5.0}
+    assert ns.inner is inner and ns.outer is outer
+    assert "step" not in vars(Child) and Child.step is Base.step
+
+
+def test_conv_ceiling_replaces_the_conv_phases_by_their_flops_at_the_stack_rate():
+    forward = _forward_module()
+    phases = {"features": 4.0, "regulariser": 3.0, "cost volume": 2.0}
+    flops = {"feature": 2e9, "regularizer": 1e9, "total": 3e9}
+    assert forward.conv_ceiling(10.0, phases, flops, 1.0) == 3.0 + 3.0  # rest + 3 GFLOP at 1/s
+    r = {"case": "640x480/5", "median_s": 10.0, "phases": phases, "flops": flops,
+         "stack_gflops": 1.0}
+    rows = forward.phase_rows(r, {"ratio": 2.0})
+    assert "| other | 1.00 | 10% |" in rows[3]  # 10 s minus the 9 s of the three phases
+    assert rows[0].endswith("| 2 | 0 |") and "| features | 4.00 | 40% |" in rows[0]
+    assert "3.33x" in rows[-1] and "| 6.00 | 60% |" in rows[-1]  # 2x at 10 s -> at 6 s

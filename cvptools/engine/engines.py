@@ -152,7 +152,7 @@ class FastEngine(Engine):
         beside_volume_tile_pixels: the same for a source view whose features are made while
             a cost volume's running sums are held (``features(..., beside_volume=True)``):
             2^14 px keeps the working memory beside them near 4 MiB a layer, at the cost of
-            more halo pixels (about 10% more feature time for those views only).
+            more halo pixels for those views only.
         chunk_bytes: cost volumes whose full-resolution buffer (the widest full-resolution
             channel count, the compute dtype) exceeds this many bytes stream through the
             regulariser in chunks of rows so sized (the encoder's 6 overlap rows included);

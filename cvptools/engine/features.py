@@ -3,7 +3,10 @@
 Each conv fused with its LeakyReLU (:func:`~cvptools.engine.fastconv.conv`) in
 ``channels_last`` layout, at most ``tile_pixels`` pixels per conv call: images one after
 another, large images in spatial tiles with a halo of one pixel per conv, which reproduces
-the untiled result exactly (:mod:`cvptools.engine.tiling`). The tiles may run on
+the untiled result exactly (:mod:`cvptools.engine.tiling`). A tile's window shrinks by a pixel
+per conv on its sides inside the image (each conv computes only the pixels the next one
+reads): along the rows always, along the columns where both sides are inside (a column
+narrowed off a ``channels_last`` tensor would need a copy). The tiles may run on
 single-threaded workers (:mod:`cvptools.engine.workers`), each taking the next tile when free.
 """
 
@@ -76,14 +79,27 @@ def fast_features(
         for c, a in zip(mods[::2], mods[1::2])
     ]
 
-    def run(x: torch.Tensor) -> torch.Tensor:
+    def run(x: torch.Tensor, top: bool = True, bottom: bool = True, left: bool = True,
+            right: bool = True) -> tuple[torch.Tensor, int, int]:
+        """The features of the window ``x``; ``top`` ... ``right``: which of its sides are
+        the image's (zero padding there). Returns them and the rows and columns of ``x``
+        their first row and column lie at (0 where nothing shrank)."""
         x = x.to(dtype).contiguous(memory_format=fmt)
+        # Rows: pad where a side is the image's, then drop the (wrong) row the padding gave
+        # the other side: a view, as rows are outermost in channels_last. Columns shrink only
+        # when both sides are inside; else both keep the padding and the halo absorbs it.
+        pad_rows, pad_cols = int(top or bottom), int(left or right)
+        dy = dx = 0
         for w, b, slope in params:
-            x = fc.conv(x, w, b, act="leaky_relu", slope=slope)
-        return x
+            x = fc.conv(x, w, b, padding=(pad_rows, pad_cols), act="leaky_relu", slope=slope)
+            if pad_rows and not (top and bottom):
+                x = x.narrow(2, int(not top), x.shape[2] - 1)
+            dy += not top
+            dx += not pad_cols
+        return x, dy, dx
 
     if workers is None and (tile_pixels is None or N * H * W <= tile_pixels):
-        return run(images).contiguous(memory_format=memory_format)
+        return run(images)[0].contiguous(memory_format=memory_format)
     out = torch.empty(N, params[-1][0].shape[0], H, W, dtype=dtype, device=images.device,
                       memory_format=memory_format)
     halo = len(params)  # one pixel per 3x3 conv
@@ -101,7 +117,8 @@ def fast_features(
 
     def piece(p: tuple[int, ...]) -> None:
         n0, n1, y0, y1, ys, ye, x0, x1, xs, xe = p
-        f = run(images[n0:n1, :, y0:y1, x0:x1])
+        f, dy, dx = run(images[n0:n1, :, y0:y1, x0:x1], y0 == 0, y1 == H, x0 == 0, x1 == W)
+        y0, x0 = y0 + dy, x0 + dx
         out[n0:n1, :, ys:ye, xs:xe] = f[..., ys - y0:ye - y0, xs - x0:xe - x0]
 
     if workers is None:

@@ -128,3 +128,46 @@ def test_features_beside_a_volume_use_their_own_tiles(monkeypatch):
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="beside_volume_tile_pixels"):
             FastEngine(beside_volume_tile_pixels=bad)
+
+
+def test_tile_windows_shrink_by_a_pixel_per_conv_inside_the_image(monkeypatch):
+    """Each conv of a tile computes only what the next one reads: its output covers the
+    tile's core plus one pixel per remaining conv on every side inside the image (rows
+    always, plus the one padded row a window with one side on the image's edge drops;
+    columns where both sides are inside, else the whole window), counted here pixel by
+    pixel, and the features still equal the untiled ones bit for bit."""
+    import cvptools.engine.features as features_module
+
+    torch.manual_seed(0)
+    net = FeatureNet(channels=(4, 4, 4)).eval()
+    H, W, tile = 60, 70, 24 * 24
+    x = torch.rand(1, 3, H, W)
+    calls = []
+    inner = features_module.fc.conv
+
+    def spy(x, w, *a, **k):
+        y = inner(x, w, *a, **k)
+        calls.append(y.shape[-2] * y.shape[-1])
+        return y
+
+    with torch.no_grad():
+        want = FastEngine(tile_pixels=None, workers=None).features(net, x)
+        monkeypatch.setattr(features_module.fc, "conv", spy)
+        got = FastEngine(tile_pixels=tile, workers=None).features(net, x)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    L = 3
+    ch, cw = plan_tiles(H, W, 1, tile, L)
+    expected = 0
+    rows, cols = windows(H, ch, L), windows(W, cw, L)
+    interior_cols = 0
+    for y0, y1, ys, ye in rows:
+        for x0, x1, xs, xe in cols:
+            inside = 0 < x0 and x1 < W
+            interior_cols += inside
+            for k in range(1, L + 1):  # conv k: its output, with L - k convs still to come
+                r = min(H, ye + L - k) - max(0, ys - (L - k))
+                r += (y0 == 0) != (y1 == H)  # the padded row on the side inside, dropped
+                c = min(W, xe + L - k) - max(0, xs - (L - k)) if inside else x1 - x0
+                expected += r * c
+    assert interior_cols and len(rows) > 2  # both shrinking cases occur
+    assert sum(calls) == expected
