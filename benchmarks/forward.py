@@ -16,7 +16,9 @@ network's slowdown factor (busy / quiet time). ``--compare-to`` times another so
 stand-in for the released implementation (this package's legacy mode, which computes the
 released numerics, run through the plain ``nn.Module`` paths the released code uses, 48
 planes, fp32, glibc's allocator) alternated with this code, and reports the speed-up of each
-round. The header names the CPU model, torch's CPU capability and whether bfloat16 is native.
+round. ``--phases`` splits the forward's time into its phases and prints the time it would
+take with both conv phases at the bare stack's throughput (:func:`conv_ceiling`). The header
+names the CPU model, torch's CPU capability and whether bfloat16 is native.
 
 Usage (from the repository root)::
 
