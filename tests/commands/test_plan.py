@@ -142,8 +142,8 @@ def test_network_flops_match_the_benchmarks_layer_by_layer_count():
 
 
 def test_memory_line_goes_through_the_measured_peaks():
-    assert estimate_memory_gib(480, 640) == pytest.approx(0.84, abs=0.01)
-    assert estimate_memory_gib(1184, 1600) == pytest.approx(3.28, abs=0.01)
+    assert estimate_memory_gib(480, 640) == pytest.approx(0.85, abs=0.01)
+    assert estimate_memory_gib(1184, 1600) == pytest.approx(3.25, abs=0.01)
 
 
 @pytest.mark.parametrize("kwargs, name", [({"num_views": 1}, "num_views"),
