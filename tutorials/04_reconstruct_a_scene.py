@@ -64,7 +64,9 @@ KEEP = "CVPTOOLS_TUTORIAL_DIR" in os.environ
 WORK = Path(os.environ["CVPTOOLS_TUTORIAL_DIR"]) if KEEP else Path(
     tempfile.mkdtemp(prefix="cvptools_tutorial4_"))
 WORK.mkdir(parents=True, exist_ok=True)
-print("working folder:", WORK)
+# A temporary folder is removed at the end of the page; its name says nothing, so only a
+# kept folder is printed.
+print("working folder:", WORK if KEEP else "a temporary folder, removed at the end")
 
 # %% [markdown]
 # ## 1. A scene on disk
