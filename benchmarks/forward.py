@@ -502,7 +502,7 @@ def run_case(case, precision, args, src=None, mode="time", busy: int = 0) -> dic
     spec = {"case": case, "precision": precision, "repeats": args.repeats,
             "threads": args.threads, "channels_last": args.channels_last, "mode": mode,
             "allocator": args.allocator, "engine": args.engine, "weights": args.weights,
-            "busy": busy, "phases": getattr(args, "phases", False) and mode == "time"}
+            "busy": busy, "phases": args.phases and mode == "time"}
     with busy_processes(busy):
         return _run_worker(case, precision, spec, src)
 
@@ -560,8 +560,9 @@ def _pool(runs: list[dict]) -> dict:
 
 def phase_rows(r: dict, released: dict | None = None) -> list[str]:
     """Markdown rows of one result's ``phases`` (seconds, share of the forward, conv
-    GFLOP/s of the two conv phases, the rest as "other") and its :func:`conv_ceiling`, with
-    the speed-up that ceiling would give against the released-equivalent of the same run."""
+    GFLOP/s of the two conv phases, the rest as "other") and its ``ceiling_s``
+    (:func:`conv_ceiling`), with the speed-up that ceiling would give against the
+    released-equivalent of the same run."""
     ph, total, fl = r["phases"], r["median_s"], r["flops"]
     conv = {"features": fl["feature"], "regulariser": fl["regularizer"]}
     rows = []
@@ -569,7 +570,7 @@ def phase_rows(r: dict, released: dict | None = None) -> list[str]:
         f = conv.get(name, fl["total"] if name == "total" else None)
         rows.append(f"| {r['case']} | {name} | {sec:.2f} | {100 * sec / total:.0f}% | "
                     + (f"{f / 1e9:.0f} | {f / sec / 1e9:.0f} |" if f and sec > 0 else "- | - |"))
-    ceiling = conv_ceiling(total, ph, fl, r["stack_gflops"])
+    ceiling = r["ceiling_s"]
     best = "-" if released is None else f"{released['ratio'] * total / ceiling:.2f}x"
     rows.append(f"| {r['case']} | ceiling: both conv phases at the bare stack's "
                 f"{r['stack_gflops']:.0f} GFLOP/s, the rest as measured | {ceiling:.2f} | "
@@ -829,12 +830,12 @@ def main(argv=None) -> int:
         print("| case | phase | s | share | conv GFLOP | GFLOP/s |")
         print("|---|---|---|---|---|---|")
         for r in timed:
+            r["ceiling_s"] = conv_ceiling(r["median_s"], r["phases"], r["flops"],
+                                          r["stack_gflops"])
             a = next((a for a in released if a["case"] == r["case"]
                       and a["precision"] == r["precision"]), None)
             for row in phase_rows(r, a):
                 print(row)
-            r["ceiling_s"] = conv_ceiling(r["median_s"], r["phases"], r["flops"],
-                                          r["stack_gflops"])
     if slowdowns:
         print()
         print(f"| case | precision | quiet s | with {args.busy} busy s | slowdown "

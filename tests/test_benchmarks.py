@@ -170,7 +170,7 @@ def test_conv_ceiling_replaces_the_conv_phases_by_their_flops_at_the_stack_rate(
     flops = {"feature": 2e9, "regularizer": 1e9, "total": 3e9}
     assert forward.conv_ceiling(10.0, phases, flops, 1.0) == 3.0 + 3.0  # rest + 3 GFLOP at 1/s
     r = {"case": "640x480/5", "median_s": 10.0, "phases": phases, "flops": flops,
-         "stack_gflops": 1.0}
+         "stack_gflops": 1.0, "ceiling_s": forward.conv_ceiling(10.0, phases, flops, 1.0)}
     rows = forward.phase_rows(r, {"ratio": 2.0})
     assert "| other | 1.00 | 10% |" in rows[3]  # 10 s minus the 9 s of the three phases
     assert rows[0].endswith("| 2 | 0 |") and "| features | 4.00 | 40% |" in rows[0]
