@@ -1,4 +1,5 @@
-"""The variance cost volume, streamed one source view at a time."""
+"""The variance cost volume: every source view inside each block of rows, or the views
+streamed one at a time."""
 
 from __future__ import annotations
 
@@ -22,8 +23,8 @@ __all__ = [
 
 #: With autograd off the volume is built in blocks of reference rows holding about this many
 #: ``(b, m, h, w)`` samples: each block's warped features (~64 B a sample with 16 float32
-#: channels) stay in the CPU cache while they are accumulated, so the volume-sized running sums
-#: are read and written once per source view instead of several times.
+#: channels) stay in the CPU cache while they are accumulated, so the sums are read and
+#: written once per block and source view instead of several times.
 WARP_CHUNK_SAMPLES = 2**16
 
 
@@ -115,16 +116,23 @@ def variance_cost_volume(
     source view sees gets cost 0 (up to the rounding of ``f^2 - f f``). ``options`` selects
     the released implementation's variants instead (:class:`VarianceOptions`).
 
-    Source views are streamed: only a running sum and sum of squares ``(B, C, M, H, W)`` are
-    kept, so peak memory does not grow with ``N`` and no ``(B, V, C, M, H, W)`` tensor exists.
-    ``src_features`` may be an iterable (e.g. a generator computing each view's features when
-    it is needed), so only one source view's features need to exist at a time. With autograd
-    off each view is warped and accumulated in blocks of reference rows (about
-    :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the CPU cache) into
-    preallocated sums, and the last view finishes each block's variance at once; with autograd
-    on, and while a graph exporter records (:func:`~cvptools.geometry.tracing.is_tracing`:
-    one block keeps the graph small), the whole volume is one block, computed out of place.
-    Both give the same values.
+    No ``(B, V, C, M, H, W)`` tensor exists. With autograd off the volume is built in blocks
+    of reference rows (about :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the
+    CPU cache), in one of two orders:
+
+    - ``src_features`` a tensor (every view already in memory): each block takes every
+      source view in turn, in block-sized sums, and writes its variance once; no
+      volume-sized sums exist beside the result.
+    - ``src_features`` an iterable (e.g. a generator computing each view's features when it
+      is needed): the views are streamed, so only one source view's features need to exist
+      at a time. A running sum and sum of squares ``(B, C, M, H, W)`` are kept (peak memory
+      does not grow with ``N``), each view is accumulated into them block by block, and the
+      last view finishes each block's variance.
+
+    With autograd on, and while a graph exporter records
+    (:func:`~cvptools.geometry.tracing.is_tracing`: one block keeps the graph small), the
+    views are streamed over the whole volume as one block, computed out of place. All give
+    the same values bit for bit (the same operations in the same order per element).
 
     Args:
         ref_features: ``(B, C, H, W)`` reference features.
@@ -134,13 +142,14 @@ def variance_cost_volume(
         srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
         options: :class:`VarianceOptions` (default: the paper's variance).
-        run_blocks: how one source view's blocks of rows run (:data:`BlockRunner`, called
-            with each block's first row; each block writes its own rows of the sums). None
-            runs them one after another in the calling thread. The views stay in order, so
-            the volume is the same.
+        run_blocks: how the blocks of rows run (:data:`BlockRunner`, called with each
+            block's first row, once for all views when ``src_features`` is a tensor, else
+            once per view; each block writes its own rows). None runs them one after another
+            in the calling thread. The views stay in order, so the volume is the same.
 
     Returns:
-        The cost volume ``(B, C, M, H, W)``.
+        The cost volume ``(B, C, M, H, W)``: in ``channels_last_3d`` memory when every view
+        is inside each block (the layout the fast regulariser reads), else contiguous.
     """
     opts = VarianceOptions() if options is None else options
     check_shape(ref_features, "ref_features", ("B", "C", ref.height, ref.width))
@@ -164,26 +173,19 @@ def variance_cost_volume(
         t = rf * rf if opts.squared_reference_mean else rf
         cost = rf * rf - t * t
         return cost if opts.squared_reference_mean else cost.clamp_min(0)
-    # Running sums: preallocated and filled block by block without autograd; with autograd,
-    # tensors of the first view (one block) updated in place where autograd allows.
-    total = torch.empty(B, C, M, H, W, dtype=dtype, device=dev) if inplace else None
-    squares = torch.empty(B, C, M, H, W, dtype=dtype, device=dev) if inplace else None
-    count = None
-    if inplace and not opts.count_all_views:
-        count = torch.empty(B, 1, M, H, W, dtype=dtype, device=dev)
-
-    def block(r0: int, feat: torch.Tensor, rays: torch.Tensor, offset: torch.Tensor,
-              first: bool, last: bool) -> None:
-        """Accumulate one source view into the block of rows from ``r0``."""
-        nonlocal total, squares, count
-        r1 = min(H, r0 + rows)
+    def accumulate(warp: tuple, r0: int, r1: int, first: bool, last: bool,
+                   sums: tuple) -> tuple:
+        """Add one source view (``warp``: its features, rays, offset) to the sums
+        ``(total, squares, count)`` of rows ``[r0, r1)``; the last view leaves the variance in
+        ``squares``. Returns the sums (new tensors for the first view with autograd)."""
+        feat, rays, offset = warp
         warped, valid = sample_along_rays(
             feat, rays[:, r0:r1], offset, d_all[:, :, r0:r1],
             align_corners=not opts.released_sampling,
             zero_outside=not opts.count_all_views,
         )
         seen = None if opts.count_all_views else valid.unsqueeze(1).to(dtype)
-        t, q, c = (None if a is None else a[:, :, :, r0:r1] for a in (total, squares, count))
+        t, q, c = sums
         if first:  # the reference is counted once, with the first view
             rf = ref_features[:, :, None, r0:r1]
             rsq = rf * rf
@@ -197,7 +199,6 @@ def variance_cost_volume(
             else:
                 t, q = warped + base, torch.addcmul(rsq, warped, warped)
                 c = None if seen is None else seen + 1
-                total, squares, count = t, q, c
             if last:
                 mean, n = t, c
         elif not last:
@@ -219,21 +220,67 @@ def variance_cost_volume(
             else:
                 mean = mean * inv
                 q = torch.addcmul(q * inv, mean, mean, value=-1)
-                squares = q if opts.squared_reference_mean else q.clamp_min(0)
+                q = q if opts.squared_reference_mean else q.clamp_min(0)
+        return t, q, c
+
+    def view_warp(i: int, feat: torch.Tensor) -> tuple:
+        # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
+        # faster on CPU, same values.
+        feat = feat.contiguous(memory_format=torch.channels_last)
+        return (feat, *reference_rays(ref, srcs.view(i), d_all.dtype, normalized=True))
+
+    if inplace and isinstance(src_features, torch.Tensor):
+        # Every view is in memory: each block of rows takes all views in turn in block-sized
+        # sums and writes its variance once, so no volume-sized sums exist beside the result.
+        warps = [view_warp(i, src_features[:, i]) for i in range(N)]
+        # The result in channels_last_3d, the layout the fast regulariser reads (its chunks
+        # are then plain copies); each block is transposed once, while it is in the cache.
+        out = torch.empty(B, C, M, H, W, dtype=dtype, device=dev,
+                          memory_format=torch.channels_last_3d)
+
+        def rows_block(r0: int) -> None:
+            r1 = min(H, r0 + rows)
+            shape = (B, C, M, r1 - r0, W)
+            sums = (torch.empty(shape, dtype=dtype, device=dev),
+                    torch.empty(shape, dtype=dtype, device=dev),
+                    None if opts.count_all_views
+                    else torch.empty((B, 1) + shape[2:], dtype=dtype, device=dev))
+            for i, warp in enumerate(warps):
+                sums = accumulate(warp, r0, r1, i == 0, i == N - 1, sums)
+            out[:, :, :, r0:r1].copy_(sums[1])
+
+        for_each_block(rows_block, range(0, H, rows), run_blocks)  # disjoint rows of out
+        return out
+
+    # Views streamed: running sums over the volume, preallocated and filled block by block
+    # without autograd; with autograd, the first view's tensors (one block), updated in place
+    # where autograd allows.
+    if inplace:
+        sums = (torch.empty(B, C, M, H, W, dtype=dtype, device=dev),
+                torch.empty(B, C, M, H, W, dtype=dtype, device=dev),
+                None if opts.count_all_views
+                else torch.empty(B, 1, M, H, W, dtype=dtype, device=dev))
+    else:
+        sums = (None, None, None)
+
+    def view_block(r0: int, warp: tuple, first: bool, last: bool) -> None:
+        nonlocal sums
+        r1 = min(H, r0 + rows)
+        if inplace:  # this block's rows of the sums
+            accumulate(warp, r0, r1, first, last,
+                       tuple(None if a is None else a[:, :, :, r0:r1] for a in sums))
+        else:
+            sums = accumulate(warp, r0, r1, first, last, sums)
 
     i = -1  # no enumerate(): its reused result tuple would keep the last view alive
     for feat in source_views(src_features, B, C, srcs):
         i += 1
-        # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
-        # faster on CPU, same values.
-        feat = feat.contiguous(memory_format=torch.channels_last)
-        rays, offset = reference_rays(ref, srcs.view(i), d_all.dtype, normalized=True)
-        first, last = i == 0, i == N - 1
-        view = functools.partial(block, feat=feat, rays=rays, offset=offset, first=first,
-                                 last=last)
-        for_each_block(view, range(0, H, rows), run_blocks)  # disjoint rows of the sums
-        del feat, rays, offset, view
-    return squares
+        block = functools.partial(view_block, warp=view_warp(i, feat), first=i == 0,
+                                  last=i == N - 1)
+        del feat
+        for_each_block(block, range(0, H, rows), run_blocks)  # disjoint rows of the sums
+        del block
+    return sums[1]
 
 
 class VarianceCostVolume(nn.Module):

@@ -388,7 +388,10 @@ class CVPMVSNet(nn.Module):
                     src_f = feats[:, 1:]
                 else:
                     feats = self._features(engine, x[:, :1 + keep], lp, workers=workers)
-                    src_f = self._view_features(engine, x, lp, feats[:, 1:], workers)
+                    # All sources kept: one tensor, so the cost volume takes every view inside
+                    # each block of rows and keeps no volume-sized running sums.
+                    src_f = (feats[:, 1:] if keep == V - 1
+                             else self._view_features(engine, x, lp, feats[:, 1:], workers))
                 ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
                 if depth is None:
                     hyp = coarse_planes(

@@ -142,8 +142,13 @@ def test_network_flops_match_the_benchmarks_layer_by_layer_count():
 
 
 def test_memory_line_goes_through_the_measured_peaks():
-    assert estimate_memory_gib(480, 640) == pytest.approx(0.85, abs=0.01)
-    assert estimate_memory_gib(1184, 1600) == pytest.approx(3.25, abs=0.01)
+    # The quiet shipped runs of benchmarks/results_forward.json the line is fitted to.
+    results = json.loads((ROOT / "benchmarks" / "results_forward.json").read_text())
+    peaks = {r["case"]: r["peak_rss_gib"] for run in results["runs"].values()
+             if not run["args"].get("busy") for r in run["results"]
+             if r.get("weights") == "shipped"}
+    assert estimate_memory_gib(480, 640) == pytest.approx(peaks["640x480/5"], abs=0.01)
+    assert estimate_memory_gib(1184, 1600) == pytest.approx(peaks["1600x1184/5"], abs=0.01)
 
 
 @pytest.mark.parametrize("kwargs, name", [({"num_views": 1}, "num_views"),

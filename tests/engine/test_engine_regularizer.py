@@ -342,6 +342,29 @@ def test_regularizer_split_over_workers_equals_the_plain_network(workers, chunk_
     assert float((wrong - want).abs().max()) > 1e-6 * scale
 
 
+@needs_workers
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_regularizer_reads_a_channels_last_3d_cost_as_a_contiguous_one(channels_last):
+    """The cost volume comes in ``channels_last_3d`` memory when every view is inside each
+    block (:func:`~cvptools.layers.variance_cost_volume`): whole, row-streamed and split over
+    workers, the logits equal those of the same values in contiguous memory bit for bit."""
+    net = regularizer(6)
+    x = torch.randn(1, 16, 4, 46, 84)
+    x_cl = x.contiguous(memory_format=torch.channels_last_3d)
+    assert x_cl.stride() != x.stride()
+    runs = [FastEngine(channels_last=channels_last),
+            FastEngine(channels_last=channels_last, chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4),
+            FastEngine(channels_last=channels_last, split_halo_share=10.0,
+                       chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4)]
+    want = plain(net, x)
+    with torch.no_grad(), wk.SingleThreadWorkers(2) as pool:
+        for engine in runs:
+            got = engine.regularize(net, x, workers=pool)
+            assert torch.equal(engine.regularize(net, x_cl, workers=pool), got)
+            scale = float(want.abs().max())
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * scale)
+
+
 def test_split_halo_share_is_checked():
     for bad in (-0.1, "0.1", True):
         with pytest.raises(ValueError, match="split_halo_share"):

@@ -199,8 +199,10 @@ def test_bad_inputs_name_the_argument():
 
 @pytest.mark.parametrize("released", [False, True])
 def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch, released):
-    """``run_blocks`` gets every block start of each view; blocks run backwards, or on
-    single-threaded workers, give the serial volume bit for bit (and the naive one)."""
+    """``run_blocks`` gets every block start: once for all views when the views are one
+    tensor (each block takes every view), once per view when they are streamed from an
+    iterable. Blocks run backwards, or on single-threaded workers, give the serial volume bit
+    for bit; both orders of the loops give the same volume bit for bit (and the naive one)."""
     import cvptools.layers.cost_volume as cv
     from cvptools.engine.workers import SingleThreadWorkers, worker_support
     from cvptools.layers.cost_volume import VarianceOptions
@@ -217,15 +219,29 @@ def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch,
         for r0 in reversed(starts):
             fn(r0)
 
+    def streamed():
+        return (src_f[:, i] for i in range(src_f.shape[1]))
+
     with torch.no_grad():
         serial = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts)
         got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts, run_blocks=backwards)
+        assert calls == [[0, 2, 4]]  # every view inside each block
+        assert torch.equal(got, serial)
+        calls.clear()
+        by_view = variance_cost_volume(ref_f, streamed(), ref, srcs, hyp, opts)
+        got = variance_cost_volume(ref_f, streamed(), ref, srcs, hyp, opts,
+                                   run_blocks=backwards)
         assert calls == [[0, 2, 4]] * 3  # each of the 3 views, all its blocks
+        # Every view inside each block: the regulariser's layout; streamed: contiguous.
+        assert serial.is_contiguous(memory_format=torch.channels_last_3d)
+        assert by_view.is_contiguous()
+        assert torch.equal(by_view, serial)
         assert torch.equal(got, serial)
         if worker_support()[0]:
             with SingleThreadWorkers(2) as workers:
-                on_workers = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts,
-                                                  run_blocks=workers.map)
-            assert torch.equal(on_workers, serial)
+                for views in (src_f, streamed()):
+                    on_workers = variance_cost_volume(ref_f, views, ref, srcs, hyp, opts,
+                                                      run_blocks=workers.map)
+                    assert torch.equal(on_workers, serial)
     if not released:
         torch.testing.assert_close(serial, _naive(cams, ref_f, src_f, hyp), rtol=0, atol=1e-6)
