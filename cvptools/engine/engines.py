@@ -30,9 +30,15 @@ class Engine(abc.ABC):
 
     Attributes:
         name: ``"plain"`` or ``"fast"``.
+        views_at_once: in inference, a model may make the features of every source view
+            before the cost volume where they take no more memory than the running sums of
+            a volume that streams the views (the volume then takes every view inside each
+            block of rows, :func:`~cvptools.layers.variance_cost_volume`); False streams
+            them, one view's features at a time.
     """
 
     name: ClassVar[str]
+    views_at_once: bool = False
 
     @abc.abstractmethod
     def features(
@@ -76,8 +82,8 @@ class Engine(abc.ABC):
 
     def before_volume(self) -> None:
         """Called by the model before it builds a volume-sized tensor (each level's cost
-        volume) and before each source view's features made beside it; an engine may release
-        memory here. Does nothing by default."""
+        volume), before each source view's features made beside it and before each level's
+        regulariser; an engine may release memory here. Does nothing by default."""
         return None
 
     def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
@@ -178,8 +184,9 @@ class FastEngine(Engine):
             size); each window streams in chunks of ``chunk_bytes / workers``. An int on a
             machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
             raises when the model runs.
-        release_heap: before each cost volume and each source view streamed into it, give
-            the C heap's free pages back to the system
+        release_heap: before each cost volume, each source view streamed into it and each
+            regulariser (:meth:`Engine.before_volume`), give the C heap's free pages back to
+            the system
             (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held
             in the heap's free lists otherwise add ~0.1 GiB to the peak memory of a 640x480
             forward. No allocator setting changes.
@@ -192,6 +199,9 @@ class FastEngine(Engine):
             the split costs the halos' share. The default, 0.12, splits the volumes of
             640x480 and 320x240 images (6% and 11% more voxels with two workers), not
             coarser ones.
+        views_at_once: see :class:`Engine`; True (the feature tiles bound the working memory
+            of many views at once). The sources' features are then made at ``tile_pixels``,
+            not ``beside_volume_tile_pixels``, and no volume-sized sums are kept.
     """
 
     tile_pixels: int | None = 2**16
@@ -201,12 +211,15 @@ class FastEngine(Engine):
     release_heap: bool = True
     workers: int | str | None = "auto"
     split_halo_share: float | None = 0.12
+    views_at_once: bool = True
     name: ClassVar[str] = "fast"
 
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             check_int(getattr(self, field), field, optional=True)
         check_workers(self.workers)
+        if not isinstance(self.views_at_once, bool):
+            raise ValueError(f"views_at_once must be True or False, got {self.views_at_once!r}")
         share = self.split_halo_share
         if share is not None and (isinstance(share, bool) or not isinstance(share, (int, float))
                                   or not 0 <= share):

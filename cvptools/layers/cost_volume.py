@@ -120,11 +120,11 @@ def variance_cost_volume(
     of reference rows (about :data:`WARP_CHUNK_SAMPLES` samples, small enough to stay in the
     CPU cache), in one of two orders:
 
-    - ``src_features`` a tensor (every view already in memory): each block takes every
-      source view in turn, in block-sized sums, and writes its variance once; no
-      volume-sized sums exist beside the result.
-    - ``src_features`` an iterable (e.g. a generator computing each view's features when it
-      is needed): the views are streamed, so only one source view's features need to exist
+    - ``src_features`` a tensor or a sequence of tensors (every view already in memory):
+      each block takes every source view in turn, in block-sized sums, and writes its
+      variance once; no volume-sized sums exist beside the result.
+    - any other iterable (e.g. a generator computing each view's features when it is
+      needed): the views are streamed, so only one source view's features need to exist
       at a time. A running sum and sum of squares ``(B, C, M, H, W)`` are kept (peak memory
       does not grow with ``N``), each view is accumulated into them block by block, and the
       last view finishes each block's variance.
@@ -137,13 +137,14 @@ def variance_cost_volume(
     Args:
         ref_features: ``(B, C, H, W)`` reference features.
         src_features: ``(B, N, C, H_s, W_s)`` source features, or an iterable of ``N``
-            tensors ``(B, C, H_s, W_s)`` in the order of ``srcs``.
+            tensors ``(B, C, H_s, W_s)`` in the order of ``srcs`` (a sequence, e.g. a list,
+            is taken to be in memory; any other iterable is streamed).
         ref: reference cameras ``(B,)`` of image size ``(H, W)`` (this level's intrinsics).
         srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
         depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
         options: :class:`VarianceOptions` (default: the paper's variance).
         run_blocks: how the blocks of rows run (:data:`BlockRunner`, called with each
-            block's first row, once for all views when ``src_features`` is a tensor, else
+            block's first row, once for all views when ``src_features`` is in memory, else
             once per view; each block writes its own rows). None runs them one after another
             in the calling thread. The views stay in order, so the volume is the same.
 
@@ -229,10 +230,10 @@ def variance_cost_volume(
         feat = feat.contiguous(memory_format=torch.channels_last)
         return (feat, *reference_rays(ref, srcs.view(i), d_all.dtype, normalized=True))
 
-    if inplace and isinstance(src_features, torch.Tensor):
+    if inplace and isinstance(src_features, (torch.Tensor, Sequence)):
         # Every view is in memory: each block of rows takes all views in turn in block-sized
         # sums and writes its variance once, so no volume-sized sums exist beside the result.
-        warps = [view_warp(i, src_features[:, i]) for i in range(N)]
+        warps = [view_warp(i, f) for i, f in enumerate(source_views(src_features, B, C, srcs))]
         # The result in channels_last_3d, the layout the fast regulariser reads (its chunks
         # are then plain copies); each block is transposed once, while it is in the cache.
         out = torch.empty(B, C, M, H, W, dtype=dtype, device=dev,

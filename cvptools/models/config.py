@@ -68,8 +68,8 @@ class CVPConfig:
             against the foreground fattening at object boundaries that no residual search can
             undo. ``"select"`` keeps a level's features of the reference and those sources
             while the level runs (``(1 + selection_views) F H W`` floats; the other sources'
-            features are made when the cost volume reads them); its measured effect and cost
-            are in ``cvptools/weights/README.md``.
+            features are made for the cost volume only); its measured effect and cost are in
+            ``cvptools/weights/README.md``.
         propagation_passes: with ``"select"``, passes of the same selection run at each
             refined level on that level's own depth estimate (factor 1, radius 2), each moving
             a blurred boundary up to 2 px towards the better match (1, the bundled weights'

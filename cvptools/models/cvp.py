@@ -380,18 +380,11 @@ class CVPMVSNet(nn.Module):
                 x = pyramid.pop()  # this level's images; the coarser ones are not kept
                 select = cfg.upsampling == "select" and depth is not None
                 # The selection scores on the first `keep` sources; their features and the
-                # reference's stay for the level. Without autograd every other source's features
-                # are made when the cost volume reads them, so memory is flat in V.
+                # reference's stay for the level. Without autograd the other sources' features
+                # are made for the cost volume only (see _source_features).
                 keep = min(V - 1, cfg.selection_views) if select else 0
-                if grad:
-                    feats = self._features(engine, x, lp, workers=workers)
-                    src_f = feats[:, 1:]
-                else:
-                    feats = self._features(engine, x[:, :1 + keep], lp, workers=workers)
-                    # All sources kept: one tensor, so the cost volume takes every view inside
-                    # each block of rows and keeps no volume-sized running sums.
-                    src_f = (feats[:, 1:] if keep == V - 1
-                             else self._view_features(engine, x, lp, feats[:, 1:], workers))
+                feats = self._features(engine, x if grad else x[:, :1 + keep], lp,
+                                       workers=workers)
                 ref_f, kept_f, kept_cams = feats[:, 0], feats[:, 1:1 + keep], srcs_l[:, :keep]
                 if depth is None:
                     hyp = coarse_planes(
@@ -410,6 +403,9 @@ class CVPMVSNet(nn.Module):
                         if chosen is not up:
                             up = chosen
                             hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
+                src_f = (feats[:, 1:] if grad or keep == V - 1
+                         else self._source_features(engine, x, lp, feats[:, 1:], hyp.shape[1],
+                                                    workers))
                 engine.before_volume()
                 cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp,
                                             opts.variance_options(), run_blocks)
@@ -417,6 +413,7 @@ class CVPMVSNet(nn.Module):
                 del x, src_f, feats
                 if not passes:
                     del ref_f, kept_f
+                engine.before_volume()  # the cost volume's freed rays and blocks go back
                 logits = self._regularize(engine, cost, lp, step=levels - 1 - level,
                                           workers=workers)
                 del cost
@@ -445,13 +442,34 @@ class CVPMVSNet(nn.Module):
             out.logits.append(lg)
         return out
 
-    def _view_features(
+    def _source_features(
+        self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor,
+        planes: int, workers: SingleThreadWorkers | None = None,
+    ) -> list[torch.Tensor] | Iterable[torch.Tensor]:
+        """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)`` images for a
+        cost volume of ``planes`` hypotheses: those of the first ``K`` sources from ``made``
+        ``(B, K, F, h, w)``, then the others'.
+
+        Where the engine allows it (``engine.views_at_once``) and the other views' features
+        and the rays of all sources but one (``extra F + 3 (N - 1)`` floats a pixel for ``N``
+        sources) take no more memory than what a streamed volume keeps beside its result (a
+        sum ``(F, M, h, w)``, a count ``(1, M, h, w)`` and one view: ``(F + 1) M + F``), they
+        are all made at once and returned as a list: the cost volume then takes every view
+        inside each block of rows. Otherwise a generator makes each when the volume reads
+        it, beside its sums, so only one of them exists at a time."""
+        F, K = made.shape[2], made.shape[1]
+        extra, sources = images.shape[1] - 1 - K, images.shape[1] - 1
+        if engine.views_at_once and extra * F + 3 * (sources - 1) <= (F + 1) * planes + F:
+            rest = self._features(engine, images[:, 1 + K:], low_precision, workers=workers)
+            return list(made.unbind(1)) + list(rest.unbind(1))
+        return self._streamed_features(engine, images, low_precision, made, workers)
+
+    def _streamed_features(
         self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor,
         workers: SingleThreadWorkers | None = None,
     ) -> Iterable[torch.Tensor]:
-        """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)``: those of the
-        first ``K`` sources from ``made`` ``(B, K, F, h, w)``, the others made when read, beside
-        the cost volume's sums (only one of them exists at a time)."""
+        """The generator of :meth:`_source_features`: the first ``K`` from ``made``, each other
+        source's features made when read, beside the cost volume's sums."""
         for i in range(made.shape[1]):
             yield made[:, i]
         for i in range(1 + made.shape[1], images.shape[1]):

@@ -199,10 +199,11 @@ def test_bad_inputs_name_the_argument():
 
 @pytest.mark.parametrize("released", [False, True])
 def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch, released):
-    """``run_blocks`` gets every block start: once for all views when the views are one
-    tensor (each block takes every view), once per view when they are streamed from an
-    iterable. Blocks run backwards, or on single-threaded workers, give the serial volume bit
-    for bit; both orders of the loops give the same volume bit for bit (and the naive one)."""
+    """``run_blocks`` gets every block start: once for all views when the views are in
+    memory (a tensor or a list: each block takes every view), once per view when they are
+    streamed from another iterable. Blocks run backwards, or on single-threaded workers,
+    give the serial volume bit for bit; both orders of the loops give the same volume bit
+    for bit (and the naive one)."""
     import cvptools.layers.cost_volume as cv
     from cvptools.engine.workers import SingleThreadWorkers, worker_support
     from cvptools.layers.cost_volume import VarianceOptions
@@ -227,6 +228,11 @@ def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch,
         got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts, run_blocks=backwards)
         assert calls == [[0, 2, 4]]  # every view inside each block
         assert torch.equal(got, serial)
+        calls.clear()
+        as_list = variance_cost_volume(ref_f, list(src_f.unbind(1)), ref, srcs, hyp, opts,
+                                       run_blocks=backwards)
+        assert calls == [[0, 2, 4]]  # a sequence is in memory: the same order
+        assert torch.equal(as_list, serial)
         calls.clear()
         by_view = variance_cost_volume(ref_f, streamed(), ref, srcs, hyp, opts)
         got = variance_cost_volume(ref_f, streamed(), ref, srcs, hyp, opts,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import weakref
 
+import pytest
 import torch
 from cvp_scenes import calibrate, plane_sample
 
@@ -17,11 +18,21 @@ def _args(s):
     return [s[k] for k in ("images", "intrinsics", "extrinsics", "depth_min", "depth_max")]
 
 
-def _compare(a, b):
-    """Depth within 1e-5 relative; logits and confidence (softmax of ~7-unit logits, whose
-    1e-6 rounding is amplified through the levels) within 1e-4."""
+def _use_engine(monkeypatch, engine):
+    """Models resolve every engine name but "plain" to ``engine``."""
+    def resolve(name, device):
+        return PlainEngine() if name == "plain" else engine
+
+    monkeypatch.setattr(cvptools.engine, "resolve_engine", resolve)
+    monkeypatch.setattr(cvp_module, "resolve_engine", resolve)
+
+
+def _compare(a, b, depth_rtol=1e-5):
+    """Depth within ``depth_rtol`` relative; logits and confidence (softmax of ~7-unit
+    logits, whose 1e-6 rounding is amplified through the levels) within 1e-4."""
     for x, y in zip(a.depths, b.depths):
-        torch.testing.assert_close(x, y, rtol=0, atol=1e-5 * float(y.detach().abs().max()))
+        torch.testing.assert_close(x, y, rtol=0,
+                                   atol=depth_rtol * float(y.detach().abs().max()))
     for x, y in zip(a.logits + a.confidences, b.logits + b.confidences):
         torch.testing.assert_close(x, y, rtol=0, atol=1e-4 * float(y.detach().abs().max()))
 
@@ -72,9 +83,12 @@ def test_tiled_inference_matches_untiled(monkeypatch):
     _compare(tiled, whole)
 
 
-def test_inference_holds_one_source_view_of_features_at_a_time():
-    """Features are made one view at a time and freed after warping: memory does not grow
-    with the number of views."""
+@pytest.mark.parametrize("engine", [PlainEngine(), FastEngine(views_at_once=False)],
+                         ids=["plain", "fast-streamed"])
+def test_inference_holds_one_source_view_of_features_at_a_time(monkeypatch, engine):
+    """Without ``views_at_once`` features are made one view at a time and freed after
+    warping: memory does not grow with the number of views."""
+    _use_engine(monkeypatch, engine)
     V = 6
     net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, feature_channels=(4, 4))).eval()
     s = plane_sample(views=V, height=16, width=20)
@@ -131,7 +145,10 @@ def test_select_inference_with_streamed_sources_matches_the_plain_forward(monkey
         plain = net(*_args(s))
     with torch.no_grad():
         fast = net(*_args(s))
-    _compare(fast, plain)
+    # Noisy images and 16 coarse planes: the fast paths' float32 rounding moves the coarse
+    # soft-argmax by up to ~1e-5 of the depth (9e-6 to 1.01e-5 with calibrations that differ
+    # only in rounding), so 2e-5.
+    _compare(fast, plain, depth_rtol=2e-5)
     assert len(calls) == 2 * (1 + net.config.propagation_passes)  # one refined level
     for extrinsics, _ in calls:
         torch.testing.assert_close(extrinsics, s["extrinsics"][:, 1:3], rtol=0, atol=0)
@@ -145,10 +162,13 @@ def test_select_inference_with_streamed_sources_matches_the_plain_forward(monkey
     assert calls
 
 
-def test_select_inference_streams_the_sources_beyond_selection_views():
+@pytest.mark.parametrize("at_once", [False, True])
+def test_select_inference_streams_the_sources_beyond_selection_views(monkeypatch, at_once):
     """With upsampling="select", inference makes the reference's and the first
     selection_views sources' features in one call and every other source's alone, none of
-    those alive when the next is made."""
+    those alive when the next is made; with ``views_at_once`` (their memory below the
+    streamed sums') the others in one call too."""
+    _use_engine(monkeypatch, FastEngine(views_at_once=at_once))
     V, K = 6, 2
     cfg = CVPConfig(levels=2, coarse_planes=8, feature_channels=(4, 4), upsampling="select",
                     selection_views=K)
@@ -168,6 +188,44 @@ def test_select_inference_streams_the_sources_beyond_selection_views():
     net.feature_net.forward = spy
     with torch.no_grad():
         net(*_args(s))
+    if at_once:  # coarsest level: the reference, then the sources; finer: 1 + K, the rest
+        assert sizes == [1, V - 1, 1 + K, V - 1 - K]
+        return
     # coarsest level: the reference, then each source alone; finer: 1 + K, then V - 1 - K
     assert sizes == [1] + [1] * (V - 1) + [1 + K] + [1] * (V - 1 - K)
     assert alive and all(n == 0 for n in alive[-(V - 1 - K):])
+
+
+def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sums(
+        monkeypatch):
+    """``views_at_once``: a level's source views are made in one call where their features
+    and the rays of all but one (``(V - 1) F + 3 (V - 2)`` floats a pixel here) take no more
+    than a streamed volume's running sums and its one view (``(F + 1) M + F``), else they
+    are streamed one at a time; the depth is the streamed forward's bit for bit."""
+    V, F = 6, 4  # 5 F + 12 = 32 floats a pixel
+    s = plane_sample(views=V, height=16, width=20)
+    inner = cvp_module.variance_cost_volume
+    out = {}
+    for at_once in (False, True):
+        _use_engine(monkeypatch, FastEngine(views_at_once=at_once))
+        for residual in (8, 2):  # (F + 1) M + F: 44 (at once), 14 (streamed)
+            torch.manual_seed(0)
+            net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, residual_hypotheses=residual,
+                                      feature_channels=(4, F))).eval()
+            sources = []
+
+            def spy(ref_f, src_f, *args, sources=sources, **kwargs):
+                sources.append(type(src_f).__name__)
+                return inner(ref_f, src_f, *args, **kwargs)
+
+            monkeypatch.setattr(cvp_module, "variance_cost_volume", spy)
+            with torch.no_grad():
+                out[at_once, residual] = net(*_args(s))
+            monkeypatch.setattr(cvp_module, "variance_cost_volume", inner)
+            # coarsest level (8 planes) first, then the residual level
+            want = (["list", "list" if residual == 8 else "generator"] if at_once
+                    else ["generator", "generator"])
+            assert sources == want, (at_once, residual)
+    for residual in (8, 2):
+        for a, b in zip(out[True, residual].depths, out[False, residual].depths):
+            assert torch.equal(a, b)
