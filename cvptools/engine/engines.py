@@ -82,8 +82,9 @@ class Engine(abc.ABC):
 
     def before_volume(self) -> None:
         """Called by the model before it builds a volume-sized tensor (each level's cost
-        volume), before each source view's features made beside it and before each level's
-        regulariser; an engine may release memory here. Does nothing by default."""
+        volume), before the source features it makes for the volume (all at once, or each
+        view beside it) and before each level's regulariser; an engine may release memory
+        here. Does nothing by default."""
         return None
 
     def worker_pool(self) -> contextlib.AbstractContextManager[SingleThreadWorkers | None]:
@@ -184,7 +185,7 @@ class FastEngine(Engine):
             size); each window streams in chunks of ``chunk_bytes / workers``. An int on a
             machine where workers cannot run (:func:`~cvptools.engine.workers.worker_support`)
             raises when the model runs.
-        release_heap: before each cost volume, each source view streamed into it and each
+        release_heap: before each cost volume, the source features made for it and each
             regulariser (:meth:`Engine.before_volume`), give the C heap's free pages back to
             the system
             (:func:`cvptools.runtime.release_free_heap`, glibc only): freed activations held

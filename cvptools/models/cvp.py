@@ -460,6 +460,7 @@ class CVPMVSNet(nn.Module):
         F, K = made.shape[2], made.shape[1]
         extra, sources = images.shape[1] - 1 - K, images.shape[1] - 1
         if engine.views_at_once and extra * F + 3 * (sources - 1) <= (F + 1) * planes + F:
+            engine.before_volume()  # the selection's freed temporaries go back first
             rest = self._features(engine, images[:, 1 + K:], low_precision, workers=workers)
             return list(made.unbind(1)) + list(rest.unbind(1))
         return self._streamed_features(engine, images, low_precision, made, workers)

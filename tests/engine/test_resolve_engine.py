@@ -137,9 +137,10 @@ def test_results_do_not_depend_on_earlier_calls():
 
 def test_fast_engine_releases_the_heap_before_each_cost_volume(monkeypatch):
     """The model calls ``before_volume`` before each level's cost volume and regulariser and
-    before each source view made beside the volume (here 2 levels, 1 source each, made
-    beside it without ``views_at_once``); the fast engine then returns the heap's free pages
-    (``release_heap``), the plain engine and ``release_heap=False`` not."""
+    before the source features it makes for the volume (all at once with ``views_at_once``,
+    else each view beside it; here 2 levels, 1 source each: 3 calls a level either way); the
+    fast engine then returns the heap's free pages (``release_heap``), the plain engine and
+    ``release_heap=False`` not."""
     from cvptools.engine import engines
     from cvptools.models import CVPConfig, CVPMVSNet
     from cvptools.runtime import release_free_heap
@@ -153,7 +154,7 @@ def test_fast_engine_releases_the_heap_before_each_cost_volume(monkeypatch):
     E = torch.eye(4).expand(1, V, 4, 4).clone()
     E[0, 1, 0, 3] = 0.5
     args = (torch.rand(1, V, 3, H, W), K, E, torch.tensor([5.0]), torch.tensor([15.0]))
-    for engine, want in ((engines.FastEngine(), 4), (engines.FastEngine(views_at_once=False), 6),
+    for engine, want in ((engines.FastEngine(), 6), (engines.FastEngine(views_at_once=False), 6),
                          (engines.FastEngine(release_heap=False), 0), (engines.PlainEngine(), 0)):
         calls.clear()
         monkeypatch.setattr("cvptools.models.cvp.resolve_engine", lambda *a, e=engine: e)
