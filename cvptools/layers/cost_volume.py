@@ -174,6 +174,7 @@ def variance_cost_volume(
         t = rf * rf if opts.squared_reference_mean else rf
         cost = rf * rf - t * t
         return cost if opts.squared_reference_mean else cost.clamp_min(0)
+
     def accumulate(warp: tuple, r0: int, r1: int, first: bool, last: bool,
                    sums: tuple) -> tuple:
         """Add one source view (``warp``: its features, rays, offset) to the sums
