@@ -225,6 +225,15 @@ def variance_cost_volume(
                 q = q if opts.squared_reference_mean else q.clamp_min(0)
         return t, q, c
 
+    def empty_sums(n: int) -> tuple:
+        """Uninitialised ``(total, squares, count)`` of ``n`` rows (no count when every view
+        counts)."""
+        shape = (B, C, M, n, W)
+        return (torch.empty(shape, dtype=dtype, device=dev),
+                torch.empty(shape, dtype=dtype, device=dev),
+                None if opts.count_all_views
+                else torch.empty((B, 1) + shape[2:], dtype=dtype, device=dev))
+
     def view_warp(i: int, feat: torch.Tensor) -> tuple:
         # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
         # faster on CPU, same values.
@@ -242,11 +251,7 @@ def variance_cost_volume(
 
         def rows_block(r0: int) -> None:
             r1 = min(H, r0 + rows)
-            shape = (B, C, M, r1 - r0, W)
-            sums = (torch.empty(shape, dtype=dtype, device=dev),
-                    torch.empty(shape, dtype=dtype, device=dev),
-                    None if opts.count_all_views
-                    else torch.empty((B, 1) + shape[2:], dtype=dtype, device=dev))
+            sums = empty_sums(r1 - r0)
             for i, warp in enumerate(warps):
                 sums = accumulate(warp, r0, r1, i == 0, i == N - 1, sums)
             out[:, :, :, r0:r1].copy_(sums[1])
@@ -257,13 +262,7 @@ def variance_cost_volume(
     # Views streamed: running sums over the volume, preallocated and filled block by block
     # without autograd; with autograd, the first view's tensors (one block), updated in place
     # where autograd allows.
-    if inplace:
-        sums = (torch.empty(B, C, M, H, W, dtype=dtype, device=dev),
-                torch.empty(B, C, M, H, W, dtype=dtype, device=dev),
-                None if opts.count_all_views
-                else torch.empty(B, 1, M, H, W, dtype=dtype, device=dev))
-    else:
-        sums = (None, None, None)
+    sums = empty_sums(H) if inplace else (None, None, None)
 
     def view_block(r0: int, warp: tuple, first: bool, last: bool) -> None:
         nonlocal sums

@@ -403,7 +403,7 @@ class CVPMVSNet(nn.Module):
                         if chosen is not up:
                             up = chosen
                             hyp, rng = self._residual_hypotheses(up, ref_l, srcs_l)
-                src_f = (feats[:, 1:] if grad or keep == V - 1
+                src_f = (feats[:, 1:] if grad
                          else self._source_features(engine, x, lp, feats[:, 1:], hyp.shape[1],
                                                     workers))
                 engine.before_volume()
@@ -445,10 +445,11 @@ class CVPMVSNet(nn.Module):
     def _source_features(
         self, engine: Engine, images: torch.Tensor, low_precision: bool, made: torch.Tensor,
         planes: int, workers: SingleThreadWorkers | None = None,
-    ) -> list[torch.Tensor] | Iterable[torch.Tensor]:
+    ) -> torch.Tensor | list[torch.Tensor] | Iterable[torch.Tensor]:
         """Each source view's features ``(B, F, h, w)`` of ``(B, V, 3, h, w)`` images for a
         cost volume of ``planes`` hypotheses: those of the first ``K`` sources from ``made``
-        ``(B, K, F, h, w)``, then the others'.
+        ``(B, K, F, h, w)``, then the others'. With every source made (``K = V - 1``),
+        ``made`` itself: the cost volume then takes every view inside each block of rows.
 
         Where the engine allows it (``engine.views_at_once``) and the other views' features
         and the rays of all sources but one (``extra F + 3 (N - 1)`` floats a pixel for ``N``
@@ -459,6 +460,8 @@ class CVPMVSNet(nn.Module):
         it, beside its sums, so only one of them exists at a time."""
         F, K = made.shape[2], made.shape[1]
         extra, sources = images.shape[1] - 1 - K, images.shape[1] - 1
+        if not extra:
+            return made
         if engine.views_at_once and extra * F + 3 * (sources - 1) <= (F + 1) * planes + F:
             engine.before_volume()  # the selection's freed temporaries go back first
             rest = self._features(engine, images[:, 1 + K:], low_precision, workers=workers)

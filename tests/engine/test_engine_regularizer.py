@@ -357,11 +357,11 @@ def test_regularizer_reads_a_channels_last_3d_cost_as_a_contiguous_one(channels_
             FastEngine(channels_last=channels_last, split_halo_share=10.0,
                        chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4)]
     want = plain(net, x)
+    scale = float(want.abs().max())
     with torch.no_grad(), wk.SingleThreadWorkers(2) as pool:
         for engine in runs:
             got = engine.regularize(net, x, workers=pool)
             assert torch.equal(engine.regularize(net, x_cl, workers=pool), got)
-            scale = float(want.abs().max())
             torch.testing.assert_close(got, want, rtol=0, atol=1e-5 * scale)
 
 
