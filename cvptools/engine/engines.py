@@ -162,11 +162,16 @@ class FastEngine(Engine):
             more halo pixels for those views only.
         chunk_bytes: cost volumes whose full-resolution buffer (the widest full-resolution
             channel count, the compute dtype) exceeds this many bytes stream through the
-            regulariser in chunks of rows so sized (the encoder's 6 overlap rows included);
-            None runs whole volumes. The default, 16 MiB, bounds the memory of a chunk
-            whatever the image size, and still gives 44 rows a chunk at 640x480 (8
-            hypotheses, float32; 14 at 1600 px wide), so the encoder's recomputed overlap
-            is a small share of the work.
+            regulariser in chunks of rows so sized (the encoder's 6 overlap rows included),
+            but of at least ``chunk_min_rows``; None runs whole volumes. A chunk's buffers
+            together take several times this (about 6x at full and half resolution). The
+            default, 8 MiB, gives 18 rows a chunk in each of two windows of a 640x480 volume
+            (8 hypotheses, float32): the regulariser of that forward then adds about 0.1 GiB
+            to its memory, not 0.2 GiB as with 16 MiB, in the same time.
+        chunk_min_rows: the fewest rows a streamed chunk holds (>= 1, rounded up to even),
+            whatever ``chunk_bytes``: each chunk recomputes the encoder's overlap, so at
+            1600 px wide, where 8 MiB would give 4 rows a window, the default 16 keeps the
+            time of larger chunks (4-row chunks took 13% longer) with buffers near 9 MiB.
         channels_last: compute in ``channels_last`` / ``channels_last_3d`` layout (oneDNN's
             fast layout).
         workers: single-threaded workers that share out the feature network's tiles, the
@@ -207,7 +212,8 @@ class FastEngine(Engine):
 
     tile_pixels: int | None = 2**16
     beside_volume_tile_pixels: int | None = 2**14
-    chunk_bytes: int | None = 16 << 20
+    chunk_bytes: int | None = 8 << 20
+    chunk_min_rows: int = 16
     channels_last: bool = True
     release_heap: bool = True
     workers: int | str | None = "auto"
@@ -218,6 +224,7 @@ class FastEngine(Engine):
     def __post_init__(self) -> None:
         for field in ("tile_pixels", "beside_volume_tile_pixels", "chunk_bytes"):
             check_int(getattr(self, field), field, optional=True)
+        check_int(self.chunk_min_rows, "chunk_min_rows")
         check_workers(self.workers)
         if not isinstance(self.views_at_once, bool):
             raise ValueError(f"views_at_once must be True or False, got {self.views_at_once!r}")
@@ -271,7 +278,8 @@ class FastEngine(Engine):
         if stats is not None:
             regularizer.check_stats(stats)
         return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes,
-                                     stats, workers, self.split_halo_share)
+                                     stats, workers, self.split_halo_share,
+                                     self.chunk_min_rows)
 
 
 def resolve_engine(name: str, device: torch.device | str) -> Engine:

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from cvptools._int_checks import check_int
 from cvptools.engine import fastconv as fc
 from cvptools.engine import rowstream as rs
 from cvptools.engine import tiling
@@ -166,6 +167,7 @@ def regularize_folded(
     net: CostRegularization3D, cost: torch.Tensor, channels_last: bool = True,
     chunk_bytes: int | None = None, stats: BatchNormStats | None = None,
     workers: SingleThreadWorkers | None = None, split_halo_share: float | None = None,
+    min_chunk_rows: int = 2,
 ) -> torch.Tensor:
     """Eval-mode logits of ``net`` (:func:`can_run_fast`) with BatchNorm folded.
 
@@ -183,6 +185,8 @@ def regularize_folded(
             ``chunk_bytes / workers.n`` a chunk) on whichever worker is free.
         split_halo_share: split only when the windows' halos add at most this share of the
             voxels; None never splits.
+        min_chunk_rows: streamed chunks hold at least this many rows, whatever
+            ``chunk_bytes`` (:func:`stream_rows`).
 
     Returns:
         ``(B, M, H, W)`` logits in the autocast dtype (else ``cost``'s), contiguous; the same
@@ -195,7 +199,8 @@ def regularize_folded(
     budget = chunk_bytes if chunk_bytes is None or pieces is None else chunk_bytes // workers.n
 
     def run(x: torch.Tensor) -> torch.Tensor:
-        rows = None if budget is None else stream_rows(net, x.shape, dtype, budget)
+        rows = (None if budget is None
+                else stream_rows(net, x.shape, dtype, budget, min_chunk_rows))
         if rows is None:
             ops = _FoldedOps(p, net.HEAD)
             return net.run(ops, [x.to(dtype).contiguous(memory_format=fmt)]).contiguous()
@@ -261,20 +266,29 @@ def _stream_plan(net: CostRegularization3D) -> tuple[tuple[str, ...], str]:
 def stream_rows(
     net: CostRegularization3D, shape: torch.Size | tuple[int, ...], dtype: torch.dtype,
     budget: int,
+    min_rows: int = 2,
 ) -> int | None:
     """Rows per streamed chunk (even, >= 2) so that a full-resolution chunk buffer (the
     widest full-resolution channel count, with the encoder's overlap rows) holds
-    ``<= budget`` bytes.
+    ``<= budget`` bytes, but at least ``min_rows`` (rounded up to even): each chunk
+    recomputes the encoder's overlap rows, so fewer rows cost more time than they save
+    memory.
 
     Args:
         net: the regulariser (its widths and encoder depth).
         shape: the cost volume's ``(B, C, M, H, W)``.
         dtype: the compute dtype.
         budget: bytes.
+        min_rows: the fewest rows a chunk (>= 1).
 
     Returns:
-        The rows, or None when the whole volume fits the budget.
+        The rows, or None when the whole volume fits the budget or takes at most one chunk
+        of ``min_rows``.
+
+    Raises:
+        ValueError: ``min_rows < 1``.
     """
+    min_rows = check_int(min_rows, "min_rows")
     B, C, M, H, W = shape
     prefix, _ = _stream_plan(net)
     channels = max([C] + [getattr(net, n)[0].weight.shape[0] for n in prefix])
@@ -282,7 +296,8 @@ def stream_rows(
     if H * row_bytes <= budget:
         return None
     overlap = 2 * (len(prefix) + 1)
-    return max(2, (budget // row_bytes - overlap) // 2 * 2)
+    rows = max(min_rows + min_rows % 2, (budget // row_bytes - overlap) // 2 * 2)
+    return None if rows >= H else rows
 
 
 class _StreamOps:

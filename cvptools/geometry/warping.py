@@ -11,9 +11,9 @@ Every function taking cameras accepts :class:`~cvptools.geometry.Camera` objects
 ``PinholeCamera`` objects (converted once by :func:`~cvptools.geometry.as_camera`). The
 plane-sweep homographies are composed from kornia's ``relative_camera_motion`` and
 ``projection_from_KRt``; the per-forward functions (:func:`relative_projection`,
-:func:`reference_rays`, :func:`project_rays`, :func:`sample_along_rays`) keep their own batched
-arithmetic, pinned to kornia's projection, ``DepthWarper`` and ``warp_frame_depth`` in
-``tests/geometry/test_kornia_interop.py``.
+:func:`ray_map`, :func:`grid_rays`, :func:`reference_rays`, :func:`project_rays`,
+:func:`sample_along_rays`) keep their own batched arithmetic, pinned to kornia's projection,
+``DepthWarper`` and ``warp_frame_depth`` in ``tests/geometry/test_kornia_interop.py``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,9 @@ __all__ = [
     "pixel_to_grid",
     "plane_sweep_homographies",
     "project_rays",
+    "grid_rays",
     "project_reference_rays",
+    "ray_map",
     "reference_rays",
     "relative_projection",
     "sample_along_rays",
@@ -167,6 +169,62 @@ def pixel_to_grid(
     )
 
 
+def ray_map(
+    ref: CameraLike, src: CameraLike, dtype: torch.dtype | None = None,
+    normalized: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """What :func:`grid_rays` makes the rays of :func:`reference_rays` from.
+
+    Args:
+        ref: reference cameras ``(B,)`` (``Camera`` or kornia ``PinholeCamera``).
+        src: source cameras ``(B,)``.
+        dtype: dtype of the result (the cameras' by default).
+        normalized: map the rays and the offset by :func:`pixel_to_grid` of the source
+            image, so a projection divided by its last entry is directly a ``grid_sample``
+            coordinate (``align_corners=True``); the last entry stays the source depth.
+
+    Returns:
+        ``A`` ``(B, 3, 3)`` of :func:`relative_projection`, its offset ``b`` ``(B, 3)``
+        (mapped where ``normalized``) and ``to_grid``: the ``(3, 3)`` map
+        :func:`grid_rays` applies to each ray where ``normalized``, else None.
+    """
+    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
+    A, b = relative_projection(ref, src)
+    dtype = A.dtype if dtype is None else dtype
+    A, b = A.to(dtype), b.to(dtype)
+    if not normalized:
+        return A, b, None
+    to_grid = pixel_to_grid(src.height, src.width, dtype, A.device)
+    return A, b @ to_grid.T, to_grid
+
+
+def grid_rays(
+    A: torch.Tensor, u: torch.Tensor, v: torch.Tensor, to_grid: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The rays ``A (u, v, 1)`` of a grid of pixels, each then mapped by ``to_grid``.
+
+    One broadcast multiply-add per ray from its own coordinates (a matrix product with an
+    inner dimension of 3 over the grid runs far below the memory speed), so a caller may make
+    the rays of a block of rows when it needs them instead of holding the whole grid's.
+
+    Args:
+        A: ``(B, 3, 3)`` (:func:`ray_map`).
+        u: ``(W,)`` the grid's column coordinates (px).
+        v: ``(h,)`` its row coordinates (px), e.g. ``Camera.pixel_axes()[1][r0:r1]``.
+        to_grid: optional ``(3, 3)`` map of each ray (:func:`ray_map`'s).
+
+    Returns:
+        ``(B, h, W, 3)`` in ``A``'s dtype.
+    """
+    cols = A.transpose(1, 2)[:, None, None]  # (B, 1, 1, 3, 3): cols[..., j, :] = A[:, :, j]
+    u, v = u.to(A.dtype), v.to(A.dtype)
+    rays = torch.addcmul(
+        cols[..., 2, :] + cols[..., 1, :] * v[None, :, None, None],
+        cols[..., 0, :], u[None, None, :, None],
+    )
+    return rays if to_grid is None else rays @ to_grid.T
+
+
 def reference_rays(
     ref: CameraLike,
     src: CameraLike,
@@ -190,31 +248,19 @@ def reference_rays(
             (``align_corners=True``); the last entry stays the source depth.
 
     Returns:
-        ``rays`` ``(B, H, W, 3)`` (``(B, P, 3)`` with ``pixels``) and ``offset`` ``(B, 3)``.
+        ``rays`` ``(B, H, W, 3)`` (``(B, P, 3)`` with ``pixels``) and ``offset`` ``(B, 3)``:
+        :func:`ray_map` made into :func:`grid_rays` over the whole grid.
     """
-    ref, src = as_camera(ref, "ref"), as_camera(src, "src")
-    # One einsum over the pixel grid instead of kornia's unproject + project: the network
-    # runs it per view and level, and kornia's projection would drop the skew K[0, 1]. Pinned
-    # to PinholeCamera.unproject/project and normalize_pixel_coordinates in the tests.
-    A, b = relative_projection(ref, src)
-    dtype = A.dtype if dtype is None else dtype
-    A, b = A.to(dtype), b.to(dtype)
+    ref = as_camera(ref, "ref")
+    # Its own 3x3 map rather than kornia's unproject + project: the network runs it per view
+    # and level, and kornia's projection would drop the skew K[0, 1]. Pinned to
+    # PinholeCamera.unproject/project and normalize_pixel_coordinates in the tests.
+    A, b, to_grid = ray_map(ref, src, dtype, normalized)
     if pixels is None:
-        # A (u, v, 1) over the grid as one broadcast multiply-add: a matmul with an inner
-        # dimension of 3 runs far below the memory speed.
-        u, v = (t.to(dtype) for t in ref.pixel_axes())
-        cols = A.transpose(1, 2)[:, None, None]  # (B, 1, 1, 3, 3): cols[..., j, :] = A[:, :, j]
-        rays = torch.addcmul(
-            cols[..., 2, :] + cols[..., 1, :] * v[None, :, None, None],
-            cols[..., 0, :], u[None, None, :, None],
-        )
-    else:
-        grid = convert_points_to_homogeneous(ref.pixel_grid().to(dtype))  # (H, W, 3)
-        rays = torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels])
-    if normalized:
-        N = pixel_to_grid(src.height, src.width, dtype, A.device)
-        rays, b = rays @ N.T, b @ N.T
-    return rays, b
+        return grid_rays(A, *ref.pixel_axes(), to_grid), b
+    grid = convert_points_to_homogeneous(ref.pixel_grid().to(A.dtype))  # (H, W, 3)
+    rays = torch.einsum("bij,bpj->bpi", A, grid.reshape(-1, 3)[pixels])
+    return (rays if to_grid is None else rays @ to_grid.T), b
 
 
 def project_rays(

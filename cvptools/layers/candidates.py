@@ -18,7 +18,7 @@ from torch import nn
 from cvptools._validation import check_shape
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.tracing import is_tracing
-from cvptools.geometry.warping import reference_rays, sample_along_rays
+from cvptools.geometry.warping import grid_rays, ray_map, reference_rays, sample_along_rays
 from cvptools.layers.cost_volume import BlockRunner, for_each_block, source_views
 
 __all__ = ["select_depth_candidates", "DepthCandidateSelection"]
@@ -223,12 +223,14 @@ def _every_pixel_cost(
     ref_f = ref_features.float()
     rows = max(1, min(H, EVERY_PIXEL_CHUNK_SAMPLES // max(1, B * K * W)))
     per_view = []
+    u, v = ref.pixel_axes()
     for i, feat in enumerate(views):
-        rays, b = reference_rays(ref, srcs.view(i), depth.dtype, normalized=True)
+        A, b, to_grid = ray_map(ref, srcs.view(i), depth.dtype, normalized=True)
         blocks = []
         for r0 in range(0, H, rows):
             r1 = min(H, r0 + rows)
-            warped, valid = sample_along_rays(feat, rays[:, r0:r1], b, depth[:, :, r0:r1])
+            warped, valid = sample_along_rays(feat, grid_rays(A, u, v[r0:r1], to_grid), b,
+                                              depth[:, :, r0:r1])
             score = (warped.float() - ref_f[:, :, None, r0:r1]).square().mean(1)
             blocks.append(score.masked_fill(~valid, float("inf")))
         per_view.append(torch.cat(blocks, 2) if len(blocks) > 1 else blocks[0])

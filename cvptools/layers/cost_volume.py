@@ -13,7 +13,7 @@ from torch import nn
 from cvptools._validation import check_batch, check_shape
 from cvptools.geometry.camera import Camera
 from cvptools.geometry.tracing import is_tracing
-from cvptools.geometry.warping import check_hypotheses, reference_rays, sample_along_rays
+from cvptools.geometry.warping import check_hypotheses, grid_rays, ray_map, sample_along_rays
 
 __all__ = [
     "variance_cost_volume", "VarianceCostVolume", "VarianceOptions", "WARP_CHUNK_SAMPLES",
@@ -169,6 +169,7 @@ def variance_cost_volume(
     dtype, dev = ref_features.dtype, ref_features.device
     inplace = not torch.is_grad_enabled() and not is_tracing()
     rows = _rows_per_block(B, M, H, W) if inplace else H
+    u, v = ref.pixel_axes()  # the reference grid, for each block's rays
     if N == 0:  # the reference alone: variance 0 (or the released formula's f^2 - f^4)
         rf = ref_features.unsqueeze(2).expand(-1, -1, M, -1, -1)
         t = rf * rf if opts.squared_reference_mean else rf
@@ -177,12 +178,13 @@ def variance_cost_volume(
 
     def accumulate(warp: tuple, r0: int, r1: int, first: bool, last: bool,
                    sums: tuple) -> tuple:
-        """Add one source view (``warp``: its features, rays, offset) to the sums
+        """Add one source view (``warp``: its features and ray map) to the sums
         ``(total, squares, count)`` of rows ``[r0, r1)``; the last view leaves the variance in
         ``squares``. Returns the sums (new tensors for the first view with autograd)."""
-        feat, rays, offset = warp
+        feat, A, offset, to_grid = warp
+        # This block's rays only: no view's rays for the whole grid are held.
         warped, valid = sample_along_rays(
-            feat, rays[:, r0:r1], offset, d_all[:, :, r0:r1],
+            feat, grid_rays(A, u, v[r0:r1], to_grid), offset, d_all[:, :, r0:r1],
             align_corners=not opts.released_sampling,
             zero_outside=not opts.count_all_views,
         )
@@ -238,7 +240,7 @@ def variance_cost_volume(
         # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
         # faster on CPU, same values.
         feat = feat.contiguous(memory_format=torch.channels_last)
-        return (feat, *reference_rays(ref, srcs.view(i), d_all.dtype, normalized=True))
+        return (feat, *ray_map(ref, srcs.view(i), d_all.dtype, normalized=True))
 
     if inplace and isinstance(src_features, (torch.Tensor, Sequence)):
         # Every view is in memory: each block of rows takes all views in turn in block-sized

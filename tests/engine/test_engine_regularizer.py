@@ -83,11 +83,11 @@ def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
     with torch.no_grad():
         whole = FastEngine(chunk_bytes=None).regularize(net, x)
         # 17 rows: 11 after the overlap, rounded down to 10
-        streamed = FastEngine(chunk_bytes=17 * row).regularize(net, x)
-        FastEngine(chunk_bytes=52 * row).regularize(net, x)  # the whole volume fits
+        streamed = FastEngine(chunk_bytes=17 * row, chunk_min_rows=2).regularize(net, x)
+        FastEngine(chunk_bytes=52 * row, chunk_min_rows=2).regularize(net, x)  # it fits
         with torch.autocast("cpu", dtype=torch.bfloat16):
             # bf16: half the bytes a row, 22 rows after the overlap
-            FastEngine(chunk_bytes=17 * row).regularize(net, x)
+            FastEngine(chunk_bytes=17 * row, chunk_min_rows=2).regularize(net, x)
     assert seen == [10, 28]
     scale = float(want.abs().max())
     torch.testing.assert_close(whole, want, rtol=0, atol=1e-5 * scale)
@@ -96,14 +96,54 @@ def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
 
 def test_regularizer_streaming_keeps_buffers_within_chunk_bytes():
     """With the default budget a chunk's largest buffer (16 float32 channels at full
-    resolution, the overlap included) stays within ``chunk_bytes``."""
+    resolution, the overlap included) stays within ``chunk_bytes`` where that leaves at least
+    ``chunk_min_rows`` rows; elsewhere a chunk has exactly ``chunk_min_rows``."""
     engine = FastEngine()
     net = CostRegularization3D()
-    for M, H, W in [(8, 480, 640), (8, 1184, 1600), (8, 240, 320), (48, 148, 200)]:
-        rows = reg.stream_rows(net, (1, 16, M, H, W), torch.float32, engine.chunk_bytes)
-        assert rows is not None and rows >= 2 and rows % 2 == 0
+    floor = engine.chunk_min_rows
+    for M, H, W in [(8, 480, 640), (8, 480, 338), (8, 240, 320)]:
+        rows = reg.stream_rows(net, (1, 16, M, H, W), torch.float32, engine.chunk_bytes,
+                               floor)
+        assert rows is not None and rows >= floor and rows % 2 == 0
         assert (rows + 6) * M * W * 16 * 4 <= engine.chunk_bytes
-    assert reg.stream_rows(net, (1, 16, 48, 60, 80), torch.float32, engine.chunk_bytes) is None
+        assert (rows + 8) * M * W * 16 * 4 > engine.chunk_bytes  # the most that fit
+    # 1600 px wide: 8 MiB holds 4 rows after the overlap, so the floor decides (as for 48
+    # hypotheses of 200 px: 7 rows).
+    for shape in [(1, 16, 8, 1184, 1600), (1, 16, 48, 148, 200)]:
+        assert reg.stream_rows(net, shape, torch.float32, engine.chunk_bytes, floor) == floor
+    assert reg.stream_rows(net, (1, 16, 8, 1184, 1600), torch.float32, engine.chunk_bytes) == 4
+    assert reg.stream_rows(net, (1, 16, 48, 30, 80), torch.float32, engine.chunk_bytes) is None
+    # The floor as large as the volume: one chunk, so the whole volume.
+    assert reg.stream_rows(net, (1, 16, 8, 16, 1600), torch.float32, 1, 16) is None
+    assert reg.stream_rows(net, (1, 16, 8, 18, 1600), torch.float32, 1, 15) == 16
+    with pytest.raises(ValueError, match="min_rows"):
+        reg.stream_rows(net, (1, 16, 8, 18, 1600), torch.float32, 1, 0)
+
+
+def test_engine_chunk_min_rows_reaches_the_streamed_regulariser(monkeypatch):
+    """``FastEngine.chunk_min_rows`` sets the rows per chunk where ``chunk_bytes`` would give
+    fewer, and the result still matches the whole volume."""
+    net = regularizer(1)
+    x = torch.randn(1, 16, 4, 52, 70)
+    seen = []
+    inner = reg.regularize_streamed
+
+    def spy(net, p, cost, rows, dtype, fmt):
+        seen.append(rows)
+        return inner(net, p, cost, rows, dtype, fmt)
+
+    monkeypatch.setattr(reg, "regularize_streamed", spy)
+    row = 4 * 70 * 16 * 4
+    with torch.no_grad():
+        whole = FastEngine(chunk_bytes=None).regularize(net, x)
+        got = FastEngine(chunk_bytes=row, chunk_min_rows=12).regularize(net, x)
+        FastEngine(chunk_bytes=row, chunk_min_rows=7).regularize(net, x)
+        FastEngine(chunk_bytes=row, chunk_min_rows=52).regularize(net, x)  # one chunk: whole
+    assert seen == [12, 8]
+    torch.testing.assert_close(got, whole, rtol=0, atol=1e-5 * float(whole.abs().max()))
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="chunk_min_rows"):
+            FastEngine(chunk_min_rows=bad)
 
 
 def test_regularizer_bf16_fast_path_close_to_plain_bf16():
@@ -325,7 +365,7 @@ def test_regularizer_split_over_workers_equals_the_plain_network(workers, chunk_
         windows_seen.append(out)
         return out
 
-    engine = FastEngine(split_halo_share=10.0, chunk_bytes=chunk)
+    engine = FastEngine(split_halo_share=10.0, chunk_bytes=chunk, chunk_min_rows=2)
     with torch.no_grad(), wk.SingleThreadWorkers(workers) as pool:
         try:
             reg.split_windows = spy
@@ -353,9 +393,10 @@ def test_regularizer_reads_a_channels_last_3d_cost_as_a_contiguous_one(channels_
     x_cl = x.contiguous(memory_format=torch.channels_last_3d)
     assert x_cl.stride() != x.stride()
     runs = [FastEngine(channels_last=channels_last),
-            FastEngine(channels_last=channels_last, chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4),
+            FastEngine(channels_last=channels_last, chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4,
+                       chunk_min_rows=2),
             FastEngine(channels_last=channels_last, split_halo_share=10.0,
-                       chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4)]
+                       chunk_bytes=(8 + 6) * 4 * 84 * 16 * 4, chunk_min_rows=2)]
     want = plain(net, x)
     scale = float(want.abs().max())
     with torch.no_grad(), wk.SingleThreadWorkers(2) as pool:

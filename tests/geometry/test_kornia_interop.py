@@ -30,9 +30,11 @@ from cvptools.geometry import (
     epipolar_geometry,
     epipolar_lines,
     fundamental_matrix,
+    grid_rays,
     num_depth_planes,
     plane_sweep_homographies,
     project_reference_rays,
+    ray_map,
     reference_rays,
     relative_projection,
     residual_search_range,
@@ -191,6 +193,35 @@ def test_reference_rays_and_project_rays_match_kornia(make_rig, seed):
             g_n[:, 0], normalize_pixel_coordinates(expected, src.height, src.width),
             rtol=0, atol=1e-12)
     assert front.all()
+
+
+@pytest.mark.parametrize("normalized", [False, True])
+def test_grid_rays_of_row_blocks_are_the_rows_of_reference_rays(make_rig, normalized):
+    """:func:`ray_map` and :func:`grid_rays` of a block of rows give those rows of
+    :func:`reference_rays` (which the test above pins to kornia); the map is
+    :func:`relative_projection` and, normalised, ``pixel_to_grid`` of the source."""
+    ref, src = _pair(make_rig, 1)
+    rays, b = reference_rays(ref, src, normalized=normalized)
+    A, b_map, to_grid = ray_map(ref.to_kornia(), src.to_kornia(), normalized=normalized)
+    A0, b0 = relative_projection(ref, src)
+    assert torch.equal(A, A0) and torch.equal(b_map, b)
+    if normalized:
+        sx, sy = 2 / (src.width - 1), 2 / (src.height - 1)
+        N = torch.tensor([[sx, 0, -1], [0, sy, -1], [0, 0, 1]], dtype=DT)
+        torch.testing.assert_close(to_grid, N, rtol=1e-15, atol=0)
+        torch.testing.assert_close(b, b0 @ N.T, rtol=1e-14, atol=1e-12)
+    else:
+        assert to_grid is None and torch.equal(b, b0)
+    u, v = ref.pixel_axes()
+    for r0, r1 in [(0, ref.height), (0, 1), (3, 7), (ref.height - 2, ref.height)]:
+        got = grid_rays(A, u, v[r0:r1], to_grid)
+        assert got.shape == (2, r1 - r0, ref.width, 3)
+        torch.testing.assert_close(got, rays[:, r0:r1], rtol=1e-14, atol=1e-14)
+    # A ray is A (u, v, 1), then mapped: at one pixel, by hand.
+    p = A @ torch.tensor([u[5], v[2], 1.0], dtype=DT)
+    want = p if to_grid is None else p @ to_grid.T
+    torch.testing.assert_close(grid_rays(A, u, v, to_grid)[:, 2, 5], want, rtol=1e-14,
+                               atol=1e-14)
 
 
 def _old_plane_sweep(ref: Camera, src: Camera, depths: torch.Tensor) -> torch.Tensor:

@@ -223,8 +223,17 @@ def test_blocks_run_in_any_order_or_on_workers_give_the_same_volume(monkeypatch,
     def streamed():
         return (src_f[:, i] for i in range(src_f.shape[1]))
 
+    ray_rows = []
+    grid_rays = cv.grid_rays
+
+    def spy_rays(A, u, v, to_grid=None):
+        ray_rows.append(len(v))
+        return grid_rays(A, u, v, to_grid)
+
+    monkeypatch.setattr(cv, "grid_rays", spy_rays)
     with torch.no_grad():
         serial = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts)
+        assert ray_rows == [2] * 9  # each view's rays made per block, never the whole grid
         got = variance_cost_volume(ref_f, src_f, ref, srcs, hyp, opts, run_blocks=backwards)
         assert calls == [[0, 2, 4]]  # every view inside each block
         assert torch.equal(got, serial)

@@ -75,7 +75,7 @@ def test_tiled_inference_matches_untiled(monkeypatch):
     with torch.no_grad():
         whole = net(*_args(s))
         assert not planned
-        engine[0] = FastEngine(tile_pixels=150, chunk_bytes=1)
+        engine[0] = FastEngine(tile_pixels=150, chunk_bytes=1, chunk_min_rows=2)
         tiled_net = CVPMVSNet(net.config).eval()
         tiled_net.load_state_dict(net.state_dict())
         tiled = tiled_net(*_args(s))

@@ -78,7 +78,7 @@ def test_fast_engine_folds_level_stats_like_the_plain_module(net):
     with torch.no_grad():
         want = PlainEngine().regularize(reg, cost, stats=stats)
         whole = FastEngine(chunk_bytes=None).regularize(reg, cost, stats=stats)
-        streamed = FastEngine(chunk_bytes=1).regularize(reg, cost, stats=stats)
+        streamed = FastEngine(chunk_bytes=1, chunk_min_rows=2).regularize(reg, cost, stats=stats)
         own = reg(cost)
     torch.testing.assert_close(whole, want, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(streamed, want, rtol=1e-4, atol=1e-4)
