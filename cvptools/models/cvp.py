@@ -452,17 +452,17 @@ class CVPMVSNet(nn.Module):
         ``made`` itself: the cost volume then takes every view inside each block of rows.
 
         Where the engine allows it (``engine.views_at_once``) and the other views' features
-        and the rays of all sources but one (``extra F + 3 (N - 1)`` floats a pixel for ``N``
-        sources) take no more memory than what a streamed volume keeps beside its result (a
-        sum ``(F, M, h, w)``, a count ``(1, M, h, w)`` and one view: ``(F + 1) M + F``), they
-        are all made at once and returned as a list: the cost volume then takes every view
-        inside each block of rows. Otherwise a generator makes each when the volume reads
-        it, beside its sums, so only one of them exists at a time."""
+        (``extra F`` floats a pixel; the volume makes each block's rays when it needs them)
+        take no more memory than what a streamed volume keeps beside its result (a sum
+        ``(F, M, h, w)``, a count ``(1, M, h, w)`` and one view: ``(F + 1) M + F``), they are
+        all made at once and returned as a list: the cost volume then takes every view inside
+        each block of rows. Otherwise a generator makes each when the volume reads it, beside
+        its sums, so only one of them exists at a time."""
         F, K = made.shape[2], made.shape[1]
-        extra, sources = images.shape[1] - 1 - K, images.shape[1] - 1
+        extra = images.shape[1] - 1 - K
         if not extra:
             return made
-        if engine.views_at_once and extra * F + 3 * (sources - 1) <= (F + 1) * planes + F:
+        if engine.views_at_once and extra * F <= (F + 1) * planes + F:
             engine.before_volume()  # the selection's freed temporaries go back first
             rest = self._features(engine, images[:, 1 + K:], low_precision, workers=workers)
             return list(made.unbind(1)) + list(rest.unbind(1))

@@ -199,16 +199,16 @@ def test_select_inference_streams_the_sources_beyond_selection_views(monkeypatch
 def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sums(
         monkeypatch):
     """``views_at_once``: a level's source views are made in one call where their features
-    and the rays of all but one (``(V - 1) F + 3 (V - 2)`` floats a pixel here) take no more
-    than a streamed volume's running sums and its one view (``(F + 1) M + F``), else they
-    are streamed one at a time; the depth is the streamed forward's bit for bit."""
-    V, F = 6, 4  # 5 F + 12 = 32 floats a pixel
+    (``(V - 1) F`` floats a pixel here) take no more than a streamed volume's running sums
+    and its one view (``(F + 1) M + F``), else they are streamed one at a time; the depth is
+    the streamed forward's bit for bit."""
+    V, F = 6, 4  # 5 F = 20 floats a pixel
     s = plane_sample(views=V, height=16, width=20)
     inner = cvp_module.variance_cost_volume
     out = {}
     for at_once in (False, True):
         _use_engine(monkeypatch, FastEngine(views_at_once=at_once))
-        for residual in (8, 2):  # (F + 1) M + F: 44 (at once), 14 (streamed)
+        for residual in (8, 4, 2):  # (F + 1) M + F: 44, 24 (at once), 14 (streamed)
             torch.manual_seed(0)
             net = CVPMVSNet(CVPConfig(levels=2, coarse_planes=8, residual_hypotheses=residual,
                                       feature_channels=(4, F))).eval()
@@ -223,9 +223,9 @@ def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sum
                 out[at_once, residual] = net(*_args(s))
             monkeypatch.setattr(cvp_module, "variance_cost_volume", inner)
             # coarsest level (8 planes) first, then the residual level
-            want = (["list", "list" if residual == 8 else "generator"] if at_once
+            want = (["list", "list" if residual > 2 else "generator"] if at_once
                     else ["generator", "generator"])
             assert sources == want, (at_once, residual)
-    for residual in (8, 2):
+    for residual in (8, 4, 2):
         for a, b in zip(out[True, residual].depths, out[False, residual].depths):
             assert torch.equal(a, b)
