@@ -52,18 +52,18 @@ __all__ = [
 
 #: Convolution GFLOP per second of the bundled weights as shipped (fp32, per-level BatchNorm
 #: statistics, ``upsampling="select"``, 96 coarse planes, 5 views, 640x480: 983 GFLOP in
-#: 7.49 s per depth map, ``benchmarks/forward.py``, ``benchmarks/results_forward.json``) on 2
+#: 7.44 s per depth map, ``benchmarks/forward.py``, ``benchmarks/results_forward.json``) on 2
 #: shared vCPUs of an AMD EPYC with AVX2 only, torch 2.13; machines with AVX-512 or native
 #: bfloat16 run faster (``--gflops``).
-MEASURED_GFLOPS = 131.0
+MEASURED_GFLOPS = 132.0
 
 #: Peak resident memory of a CPU inference with the bundled weights as shipped (fp32, fast
 #: engine, 5 views, glibc's default allocator) as a line in the input's megapixels, through
-#: the two peaks of ``benchmarks/results_forward.json``: 0.82 GiB at 640x480 and 2.38 GiB at
+#: the two peaks of ``benchmarks/results_forward.json``: 0.73 GiB at 640x480 and 2.40 GiB at
 #: 1600x1184.
-MEMORY_BASE_GIB = 0.520
+MEMORY_BASE_GIB = 0.412
 #: See :data:`MEMORY_BASE_GIB`.
-MEMORY_GIB_PER_MPX = 0.984
+MEMORY_GIB_PER_MPX = 1.048
 
 
 def _flops(module: torch.nn.Module, x: torch.Tensor) -> int:
