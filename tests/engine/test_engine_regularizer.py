@@ -65,12 +65,8 @@ def test_regularizer_row_streaming_equals_the_plain_network(shape, channels_last
             torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
 
 
-def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
-    """The engine's knob: ``chunk_bytes`` picks streaming and its rows per chunk (even, with
-    the 6-row overlap), and float32 streaming matches the plain path."""
-    net = regularizer(1)
-    x = torch.randn(1, 16, 4, 52, 70)
-    want = plain(net, x)
+def _spy_streamed_rows(monkeypatch) -> list[int]:
+    """The rows per chunk of each streamed regulariser run from now on, in order."""
     seen = []
     inner = reg.regularize_streamed
 
@@ -79,6 +75,16 @@ def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
         return inner(net, p, cost, rows, dtype, fmt)
 
     monkeypatch.setattr(reg, "regularize_streamed", spy)
+    return seen
+
+
+def test_regularizer_streams_volumes_above_chunk_bytes(monkeypatch):
+    """The engine's knob: ``chunk_bytes`` picks streaming and its rows per chunk (even, with
+    the 6-row overlap), and float32 streaming matches the plain path."""
+    net = regularizer(1)
+    x = torch.randn(1, 16, 4, 52, 70)
+    want = plain(net, x)
+    seen = _spy_streamed_rows(monkeypatch)
     row = 4 * 70 * 16 * 4  # bytes of one row: M W, 16 float32 channels
     with torch.no_grad():
         whole = FastEngine(chunk_bytes=None).regularize(net, x)
@@ -125,14 +131,7 @@ def test_engine_chunk_min_rows_reaches_the_streamed_regulariser(monkeypatch):
     fewer, and the result still matches the whole volume."""
     net = regularizer(1)
     x = torch.randn(1, 16, 4, 52, 70)
-    seen = []
-    inner = reg.regularize_streamed
-
-    def spy(net, p, cost, rows, dtype, fmt):
-        seen.append(rows)
-        return inner(net, p, cost, rows, dtype, fmt)
-
-    monkeypatch.setattr(reg, "regularize_streamed", spy)
+    seen = _spy_streamed_rows(monkeypatch)
     row = 4 * 70 * 16 * 4
     with torch.no_grad():
         whole = FastEngine(chunk_bytes=None).regularize(net, x)
