@@ -167,7 +167,7 @@ class FastEngine(Engine):
             together take several times this (about 6x at full and half resolution). The
             default, 8 MiB, gives 18 rows a chunk in each of two windows of a 640x480 volume
             (8 hypotheses, float32): the regulariser of that forward then adds about 0.1 GiB
-            to its memory, not 0.2 GiB as with 16 MiB, in the same time.
+            to its memory, where 16 MiB chunks add 0.2 GiB in the same time.
         chunk_min_rows: the fewest rows a streamed chunk holds (>= 1, rounded up to even),
             whatever ``chunk_bytes``: each chunk recomputes the encoder's overlap, so at
             1600 px wide, where 8 MiB would give 4 rows a window, the default 16 keeps the

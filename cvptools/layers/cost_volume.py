@@ -169,12 +169,12 @@ def variance_cost_volume(
     dtype, dev = ref_features.dtype, ref_features.device
     inplace = not torch.is_grad_enabled() and not is_tracing()
     rows = _rows_per_block(B, M, H, W) if inplace else H
-    u, v = ref.pixel_axes()  # the reference grid, for each block's rays
     if N == 0:  # the reference alone: variance 0 (or the released formula's f^2 - f^4)
         rf = ref_features.unsqueeze(2).expand(-1, -1, M, -1, -1)
         t = rf * rf if opts.squared_reference_mean else rf
         cost = rf * rf - t * t
         return cost if opts.squared_reference_mean else cost.clamp_min(0)
+    u, v = ref.pixel_axes()  # the reference grid, for each block's rays
 
     def accumulate(warp: tuple, r0: int, r1: int, first: bool, last: bool,
                    sums: tuple) -> tuple:
