@@ -278,12 +278,14 @@ def _same_shape_stack(torch, net, width: int, height: int, views: int, levels: i
 
 #: What ``--phases`` times: (module, attribute, phase). The model calls each through its
 #: engine or its module's globals, so wrapping the attribute times every call of a forward.
+#: ``VarianceRows.fill`` runs inside the regulariser's windows, on its workers.
 PHASE_TARGETS = (
     ("cvptools.engine.engines", "FastEngine.features", "features"),
     ("cvptools.engine.engines", "PlainEngine.features", "features"),
     ("cvptools.engine.engines", "FastEngine.regularize", "regulariser"),
     ("cvptools.engine.engines", "PlainEngine.regularize", "regulariser"),
     ("cvptools.models.cvp", "variance_cost_volume", "cost volume"),
+    ("cvptools.layers.cost_volume", "VarianceRows.fill", "cost volume"),
     ("cvptools.models.cvp", "select_depth_candidates", "depth selection"),
     ("cvptools.layers.hypotheses", "ResidualHypotheses.forward", "residual ranges"),
 )
@@ -293,16 +295,33 @@ PHASE_TARGETS = (
 def phase_timer(targets=PHASE_TARGETS, clock=time.perf_counter):
     """Wall seconds per phase of what runs inside, each call's own time only: a phase called
     inside another (a source view's features made while the cost volume reads them) counts
-    to itself, not to its caller. ``targets``: (module name or object, dotted attribute,
-    phase); attributes a tree lacks are skipped. Yields the dict it fills."""
+    to itself, not to its caller. A call on another thread (a worker) counts as wall time its
+    seconds divided by the number of threads that ran that phase inside the same phase of the
+    calling thread (the workers run side by side), taken from that phase. ``targets``:
+    (module name or object, dotted attribute, phase); attributes a tree lacks are skipped.
+    Yields the dict it fills."""
     import importlib
+    import threading
 
     spent: dict[str, float] = {}
-    stack: list[str] = []
+    stack: list[str] = []  # the calling thread's
+    owner = threading.get_ident()
+    lock = threading.Lock()
+    on_workers: dict[tuple[str, str | None], dict[int, float]] = {}
     undo = []
 
     def timed(inner, phase):
         def call(*a, **k):
+            me = threading.get_ident()
+            if me != owner:
+                t = clock()
+                try:
+                    return inner(*a, **k)
+                finally:
+                    dt = clock() - t
+                    with lock:
+                        seen = on_workers.setdefault((phase, stack[-1] if stack else None), {})
+                        seen[me] = seen.get(me, 0.0) + dt
             stack.append(phase)
             t = clock()
             try:
@@ -313,6 +332,13 @@ def phase_timer(targets=PHASE_TARGETS, clock=time.perf_counter):
                 spent[phase] = spent.get(phase, 0.0) + dt
                 if stack:
                     spent[stack[-1]] -= dt
+                elif on_workers:  # the outermost call ended: its workers' share
+                    for (ph, parent), per_thread in on_workers.items():
+                        wall = sum(per_thread.values()) / len(per_thread)
+                        spent[ph] = spent.get(ph, 0.0) + wall
+                        if parent is not None:
+                            spent[parent] -= wall
+                    on_workers.clear()
         return call
 
     try:

@@ -164,6 +164,43 @@ def test_phase_timer_counts_each_phase_once_and_a_nested_call_to_its_own_phase()
     assert "step" not in vars(Child) and Child.step is Base.step
 
 
+def test_phase_timer_counts_workers_side_by_side_and_takes_their_share_from_the_caller():
+    """A phase that runs on worker threads inside another phase of the calling thread counts
+    its seconds over the threads (they run side by side), taken from the enclosing phase."""
+    import threading
+
+    forward = _forward_module()
+    local = threading.local()
+
+    def now():
+        return getattr(local, "t", 0.0)
+
+    def advance(dt):
+        local.t = now() + dt
+
+    both = threading.Barrier(2)  # both alive at once, as a pool's workers are
+
+    def work(dt):
+        advance(dt)
+        both.wait()
+
+    ns = types.SimpleNamespace(work=work)
+
+    def outer():
+        advance(1.0)
+        threads = [threading.Thread(target=ns.work, args=(dt,)) for dt in (3.0, 5.0)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        advance(4.0)  # the calling thread's clock: the workers' wall time and its own
+
+    ns.outer = outer
+    with forward.phase_timer([(ns, "work", "w"), (ns, "outer", "o")], clock=now) as spent:
+        ns.outer()
+    assert spent == {"w": 4.0, "o": 1.0}
+
+
 def test_conv_ceiling_replaces_the_conv_phases_by_their_flops_at_the_stack_rate():
     forward = _forward_module()
     phases = {"features": 4.0, "regulariser": 3.0, "cost volume": 2.0}

@@ -16,6 +16,7 @@ from cvptools.engine import fastconv
 from cvptools.engine import features as feat
 from cvptools.engine import regularizer as reg
 from cvptools.engine.workers import SingleThreadWorkers, check_workers, resolve_workers
+from cvptools.layers.cost_volume import VarianceRows
 from cvptools.layers.regularization import BatchNormStats, per_sample_batch_stats
 from cvptools.runtime import release_free_heap
 
@@ -60,12 +61,14 @@ class Engine(abc.ABC):
     def regularize(
         self,
         regularizer: nn.Module,
-        cost: torch.Tensor,
+        cost: torch.Tensor | VarianceRows,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
         workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
-        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``.
+        """Logits ``(B, M, H, W)`` of a cost volume ``(B, C, M, H, W)``: a tensor, or a
+        :class:`~cvptools.layers.VarianceRows` computed where it is read (an engine that
+        cannot read it so makes its whole volume first; see :meth:`takes_cost_rows`).
 
         ``volume_stats`` True: every BatchNorm normalises with each sample's own statistics
         (:func:`~cvptools.layers.regularization.per_sample_batch_stats`); ``stats``: with
@@ -78,6 +81,14 @@ class Engine(abc.ABC):
 
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         """Whether a call with ``module`` would take a fast path now (grad mode included)."""
+        return False
+
+    def takes_cost_rows(
+        self, regularizer: nn.Module, volume_stats: bool = False, fixed_stats: bool = False
+    ) -> bool:
+        """Whether :meth:`regularize` of ``regularizer`` now (grad mode included) reads a
+        :class:`~cvptools.layers.VarianceRows` where it needs it rather than making its whole
+        volume first, so a model may pass one instead of the volume. False by default."""
         return False
 
     def before_volume(self) -> None:
@@ -104,11 +115,13 @@ def _plain_features(
 
 
 def _plain_regularize(
-    regularizer: nn.Module, cost: torch.Tensor, volume_stats: bool,
+    regularizer: nn.Module, cost: torch.Tensor | VarianceRows, volume_stats: bool,
     stats: BatchNormStats | None,
 ) -> torch.Tensor:
     if volume_stats and stats is not None:
         raise ValueError("volume_stats and stats exclude each other")
+    if isinstance(cost, VarianceRows):
+        cost = cost.volume()
     if volume_stats:
         return per_sample_batch_stats(regularizer, cost)
     if stats is not None:
@@ -135,7 +148,7 @@ class PlainEngine(Engine):
     def regularize(
         self,
         regularizer: nn.Module,
-        cost: torch.Tensor,
+        cost: torch.Tensor | VarianceRows,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
         workers: SingleThreadWorkers | None = None,
@@ -200,7 +213,9 @@ class FastEngine(Engine):
             cost volume into one window of columns or rows per worker, each with a halo of
             the network's receptive radius (18 px), when the halos add at most this share of
             the voxels (:func:`~cvptools.engine.regularizer.split_windows`); None never
-            splits. Beside a busy process the windows lose only the shared core's share,
+            splits. A :class:`~cvptools.layers.VarianceRows` cost is then computed by each
+            window, chunk by chunk, so its whole volume never exists (unsplit, it is made
+            whole first). Beside a busy process the windows lose only the shared core's share,
             where OpenMP's even split of every conv waits for that core; on a quiet machine
             the split costs the halos' share. The default, 0.12, splits the volumes of
             640x480 and 320x240 images (6% and 11% more voxels with two workers), not
@@ -236,6 +251,12 @@ class FastEngine(Engine):
     def takes_fast_path(self, module: nn.Module, volume_stats: bool = False) -> bool:
         return feat.can_run_fast(module) or reg.can_run_fast(module, volume_stats)
 
+    def takes_cost_rows(
+        self, regularizer: nn.Module, volume_stats: bool = False, fixed_stats: bool = False
+    ) -> bool:
+        # Folded BatchNorm only: per-volume statistics need the whole volume.
+        return not volume_stats and reg.can_run_fast(regularizer, fixed_stats=fixed_stats)
+
     def before_volume(self) -> None:
         if self.release_heap:
             release_free_heap()
@@ -263,18 +284,20 @@ class FastEngine(Engine):
     def regularize(
         self,
         regularizer: nn.Module,
-        cost: torch.Tensor,
+        cost: torch.Tensor | VarianceRows,
         volume_stats: bool = False,
         stats: BatchNormStats | None = None,
         workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         if not reg.can_run_fast(regularizer, volume_stats, fixed_stats=stats is not None):
             return _plain_regularize(regularizer, cost, volume_stats, stats)
-        regularizer.check_cost(cost)
+        lazy = isinstance(cost, VarianceRows)
+        regularizer.check_cost(torch.empty(cost.shape, device="meta") if lazy else cost)
         if volume_stats:
             if stats is not None:
                 raise ValueError("volume_stats and stats exclude each other")
-            return reg.regularize_volume_stats(regularizer, cost, self.channels_last)
+            return reg.regularize_volume_stats(regularizer, cost.volume() if lazy else cost,
+                                               self.channels_last)
         if stats is not None:
             regularizer.check_stats(stats)
         return reg.regularize_folded(regularizer, cost, self.channels_last, self.chunk_bytes,

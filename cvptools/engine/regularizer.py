@@ -33,6 +33,7 @@ from cvptools.engine import fastconv as fc
 from cvptools.engine import rowstream as rs
 from cvptools.engine import tiling
 from cvptools.engine.workers import SingleThreadWorkers
+from cvptools.layers.cost_volume import VarianceRows
 from cvptools.layers.regularization import BatchNormStats, CostRegularization3D
 
 __all__ = [
@@ -164,7 +165,7 @@ def _layout(channels_last: bool) -> torch.memory_format:
 
 
 def regularize_folded(
-    net: CostRegularization3D, cost: torch.Tensor, channels_last: bool = True,
+    net: CostRegularization3D, cost: torch.Tensor | VarianceRows, channels_last: bool = True,
     chunk_bytes: int | None = None, stats: BatchNormStats | None = None,
     workers: SingleThreadWorkers | None = None, split_halo_share: float | None = None,
     min_chunk_rows: int = 2,
@@ -173,7 +174,10 @@ def regularize_folded(
 
     Args:
         net: the regulariser.
-        cost: ``(B, C, M, H, W)`` with even ``M, H, W``.
+        cost: ``(B, C, M, H, W)`` with even ``M, H, W``: a tensor, or a
+            :class:`~cvptools.layers.VarianceRows`, whose values each split window computes
+            where it reads them (its rows chunk by chunk when streamed), so the whole volume
+            never exists; unsplit, its whole volume is made first (its own ``run_blocks``).
         channels_last: compute in ``channels_last_3d`` layout.
         chunk_bytes: volumes whose full-resolution buffer (at the widest full-resolution
             channel count, the compute dtype) exceeds this are row-streamed
@@ -197,13 +201,17 @@ def regularize_folded(
     p = folded_params(net, dtype, fmt, stats)
     pieces = split_windows(net, cost.shape, workers.n if workers else 1, split_halo_share)
     budget = chunk_bytes if chunk_bytes is None or pieces is None else chunk_bytes // workers.n
+    if pieces is None and isinstance(cost, VarianceRows):
+        cost = cost.volume()  # its blocks on its own runner, not in this thread alone
 
-    def run(x: torch.Tensor) -> torch.Tensor:
+    def run(x: torch.Tensor | VarianceRows) -> torch.Tensor:
         rows = (None if budget is None
                 else stream_rows(net, x.shape, dtype, budget, min_chunk_rows))
         if rows is None:
             ops = _FoldedOps(p, net.HEAD)
-            return net.run(ops, [x.to(dtype).contiguous(memory_format=fmt)]).contiguous()
+            x = (x.to(dtype).contiguous(memory_format=fmt) if isinstance(x, torch.Tensor)
+                 else _row_window(x, 0, x.shape[-2], dtype, fmt))
+            return net.run(ops, [x]).contiguous()
         return regularize_streamed(net, p, x, rows, dtype, fmt)
 
     if pieces is None:
@@ -213,7 +221,8 @@ def regularize_folded(
 
     def piece(window: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]) -> None:
         (y0, y1, ya, yb), (x0, x1, xa, xb) = window
-        z = run(cost[..., y0:y1, x0:x1])
+        z = run(cost[..., y0:y1, x0:x1] if isinstance(cost, torch.Tensor)
+                else cost.window((y0, y1), (x0, x1)))
         out[..., ya:yb, xa:xb] = z[..., ya - y0:yb - y0, xa - x0:xb - x0]
 
     workers.map(piece, pieces)
@@ -366,15 +375,17 @@ class _StreamOps:
 
 
 def regularize_streamed(
-    net: CostRegularization3D, p: dict[str, tuple], cost: torch.Tensor, rows: int,
-    dtype: torch.dtype, fmt: torch.memory_format,
+    net: CostRegularization3D, p: dict[str, tuple], cost: torch.Tensor | VarianceRows,
+    rows: int, dtype: torch.dtype, fmt: torch.memory_format,
 ) -> torch.Tensor:
     """``net``'s topology over chunks of ``rows`` (even) rows of ``cost``.
 
     Args:
         net: the regulariser (:func:`can_run_fast`).
         p: its :func:`folded_params` in ``dtype`` and ``fmt``.
-        cost: ``(B, C, M, H, W)`` with even ``M, H, W``.
+        cost: ``(B, C, M, H, W)`` with even ``M, H, W``: a tensor, or a
+            :class:`~cvptools.layers.VarianceRows` whose rows each chunk computes (the rows
+            it shares with the previous chunk copied from that chunk).
         rows: rows per chunk (even, >= 2; the last chunk may be shorter).
         dtype: the compute dtype.
         fmt: the compute layout.
@@ -385,27 +396,45 @@ def regularize_streamed(
     B, C, M, H, W = cost.shape
     out = torch.empty(B, M, H, W, dtype=dtype, device=cost.device)
     ops = _StreamOps(net, p, out)
+    shared = None  # the previous chunk's rows that the next one reads again
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
         ops.start(r0, r1, r1 == H)
         e = ops.extra
-        net.run(ops, [_row_window(cost, r0 - e, r1 + e, dtype, fmt)])
+        x = _row_window(cost, r0 - e, r1 + e, dtype, fmt, shared)
+        if r1 < H and not isinstance(cost, torch.Tensor):
+            shared = (r1 - e, x.narrow(-2, x.shape[-2] - 2 * e, 2 * e).clone())
+        net.run(ops, [x])
+        del x
     if ops.done != H or any(len(q) for q in ops.queues.values()):  # a wiring error
         raise RuntimeError(f"row streaming produced {ops.done} of {H} rows")
     return out
 
 
 def _row_window(
-    cost: torch.Tensor, lo: int, hi: int, dtype: torch.dtype, fmt: torch.memory_format
+    cost: torch.Tensor | VarianceRows, lo: int, hi: int, dtype: torch.dtype,
+    fmt: torch.memory_format, shared: tuple[int, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Rows ``[lo, hi)`` of ``(B, C, M, H, W)`` as a new ``dtype`` tensor in layout ``fmt``,
-    rows outside ``[0, H)`` zero (one copy)."""
+    rows outside ``[0, H)`` zero: one copy of a tensor's rows, or a
+    :class:`~cvptools.layers.VarianceRows`' rows computed, except those in ``shared``
+    (``(first row, rows)`` already computed)."""
     H = cost.shape[-2]
     shape = list(cost.shape)
     shape[-2] = hi - lo
     x = torch.empty(shape, dtype=dtype, device=cost.device, memory_format=fmt)
     a, b = max(lo, 0), min(hi, H)
-    x.narrow(-2, a - lo, b - a).copy_(cost.narrow(-2, a, b - a))
+    if isinstance(cost, torch.Tensor):
+        x.narrow(-2, a - lo, b - a).copy_(cost.narrow(-2, a, b - a))
+        return _zero_outside(x, lo, H)
+    if shared is not None:
+        s0, part = shared
+        n = min(b, s0 + part.shape[-2]) - a
+        if s0 <= a and n > 0:
+            x.narrow(-2, a - lo, n).copy_(part.narrow(-2, a - s0, n))
+            a += n
+    if a < b:
+        cost.fill(x.narrow(-2, a - lo, b - a), a, b)
     return _zero_outside(x, lo, H)
 
 

@@ -5,7 +5,7 @@ Example:
 """
 
 from cvptools.layers.candidates import DepthCandidateSelection, select_depth_candidates
-from cvptools.layers.cost_volume import VarianceCostVolume, variance_cost_volume
+from cvptools.layers.cost_volume import VarianceCostVolume, VarianceRows, variance_cost_volume
 from cvptools.layers.hypotheses import (
     ResidualHypotheses,
     plane_hypotheses,
@@ -42,6 +42,7 @@ __all__ = [
     "LevelNormStats",
     "ResidualHypotheses",
     "VarianceCostVolume",
+    "VarianceRows",
     "downsample_image",
     "image_pyramid",
     "per_sample_batch_stats",

@@ -1,5 +1,6 @@
-"""The variance cost volume: every source view inside each block of rows, or the views
-streamed one at a time."""
+"""The variance cost volume: every source view inside each block of rows (the whole volume,
+or any window of it where it is read: :class:`VarianceRows`), or the views streamed one at a
+time."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from cvptools.geometry.tracing import is_tracing
 from cvptools.geometry.warping import check_hypotheses, grid_rays, ray_map, sample_along_rays
 
 __all__ = [
-    "variance_cost_volume", "VarianceCostVolume", "VarianceOptions", "WARP_CHUNK_SAMPLES",
-    "source_views", "BlockRunner", "for_each_block",
+    "variance_cost_volume", "VarianceCostVolume", "VarianceOptions", "VarianceRows",
+    "WARP_CHUNK_SAMPLES", "source_views", "BlockRunner", "for_each_block",
 ]
 
 
@@ -122,7 +123,9 @@ def variance_cost_volume(
 
     - ``src_features`` a tensor or a sequence of tensors (every view already in memory):
       each block takes every source view in turn, in block-sized sums, and writes its
-      variance once; no volume-sized sums exist beside the result.
+      variance once; no volume-sized sums exist beside the result. This is
+      :meth:`VarianceRows.volume`, and :class:`VarianceRows` gives any window of rows of it
+      without the rest.
     - any other iterable (e.g. a generator computing each view's features when it is
       needed): the views are streamed, so only one source view's features need to exist
       at a time. A running sum and sum of squares ``(B, C, M, H, W)`` are kept (peak memory
@@ -152,46 +155,108 @@ def variance_cost_volume(
         The cost volume ``(B, C, M, H, W)``: in ``channels_last_3d`` memory when every view
         is inside each block (the layout the fast regulariser reads), else contiguous.
     """
-    opts = VarianceOptions() if options is None else options
-    check_shape(ref_features, "ref_features", ("B", "C", ref.height, ref.width))
-    B, C, H, W = ref_features.shape
-    if isinstance(src_features, torch.Tensor):
-        check_shape(src_features, "src_features", ("B", "N", C, "H", "W"))
-        check_batch(B, src_features.shape[0], "src_features")
-        N = src_features.shape[1]
-    else:
-        N = srcs.batch_shape[1] if len(srcs.batch_shape) == 2 else "N"
-    if tuple(srcs.batch_shape) != (B, N):
-        raise ValueError(f"srcs must have batch shape ({B}, {N}), got {tuple(srcs.batch_shape)}")
-    d_all = check_hypotheses(depth_hypotheses, B, H, W, positive=opts.require_positive)
-    M = d_all.shape[1]
-    ref_features = ref_features.contiguous()  # once, not per block, whatever its layout
-    dtype, dev = ref_features.dtype, ref_features.device
+    var = _Variance(ref_features, src_features, ref, srcs, depth_hypotheses, options)
+    opts, N = var.opts, var.N
+    B, C, M, H, W = var.shape
     inplace = not torch.is_grad_enabled() and not is_tracing()
-    rows = _rows_per_block(B, M, H, W) if inplace else H
     if N == 0:  # the reference alone: variance 0 (or the released formula's f^2 - f^4)
-        rf = ref_features.unsqueeze(2).expand(-1, -1, M, -1, -1)
+        rf = var.ref_features.unsqueeze(2).expand(-1, -1, M, -1, -1)
         t = rf * rf if opts.squared_reference_mean else rf
         cost = rf * rf - t * t
         return cost if opts.squared_reference_mean else cost.clamp_min(0)
-    u, v = ref.pixel_axes()  # the reference grid, for each block's rays
+    if inplace and isinstance(src_features, (torch.Tensor, Sequence)):
+        return VarianceRows._of(var, src_features, run_blocks).volume()
+    rows = _rows_per_block(B, M, H, W) if inplace else H
+    # Views streamed: running sums over the volume, preallocated and filled block by block
+    # without autograd; with autograd, the first view's tensors (one block), updated in place
+    # where autograd allows.
+    sums = var.empty_sums(H, W) if inplace else (None, None, None)
+    cols = (0, W)
 
-    def accumulate(warp: tuple, r0: int, r1: int, first: bool, last: bool,
-                   sums: tuple) -> tuple:
-        """Add one source view (``warp``: its features and ray map) to the sums
-        ``(total, squares, count)`` of rows ``[r0, r1)``; the last view leaves the variance in
-        ``squares``. Returns the sums (new tensors for the first view with autograd)."""
+    def view_block(r0: int, warp: tuple, first: bool, last: bool) -> None:
+        nonlocal sums
+        r1 = min(H, r0 + rows)
+        if inplace:  # this block's rows of the sums
+            var.accumulate(warp, (r0, r1), cols, first, last,
+                           tuple(None if a is None else a[:, :, :, r0:r1] for a in sums), True)
+        else:
+            sums = var.accumulate(warp, (r0, r1), cols, first, last, sums, False)
+
+    i = -1  # no enumerate(): its reused result tuple would keep the last view alive
+    for feat in source_views(src_features, B, C, srcs):
+        i += 1
+        block = functools.partial(view_block, warp=var.view_warp(i, feat), first=i == 0,
+                                  last=i == N - 1)
+        del feat
+        for_each_block(block, range(0, H, rows), run_blocks)  # disjoint rows of the sums
+        del block
+    return sums[1]
+
+
+class _Variance:
+    """The validated inputs of a variance cost volume and its one per-element rule
+    (:meth:`accumulate`), shared by every order the volume is built in."""
+
+    def __init__(self, ref_features: torch.Tensor,
+                 src_features: torch.Tensor | Iterable[torch.Tensor], ref: Camera, srcs: Camera,
+                 depth_hypotheses: torch.Tensor, options: VarianceOptions | None) -> None:
+        self.opts = opts = VarianceOptions() if options is None else options
+        check_shape(ref_features, "ref_features", ("B", "C", ref.height, ref.width))
+        B, C, H, W = ref_features.shape
+        if isinstance(src_features, torch.Tensor):
+            check_shape(src_features, "src_features", ("B", "N", C, "H", "W"))
+            check_batch(B, src_features.shape[0], "src_features")
+            N = src_features.shape[1]
+        else:
+            N = srcs.batch_shape[1] if len(srcs.batch_shape) == 2 else "N"
+        if tuple(srcs.batch_shape) != (B, N):
+            raise ValueError(
+                f"srcs must have batch shape ({B}, {N}), got {tuple(srcs.batch_shape)}")
+        self.d_all = check_hypotheses(depth_hypotheses, B, H, W, positive=opts.require_positive)
+        self.N, self.ref, self.srcs = N, ref, srcs
+        self.shape = (B, C, self.d_all.shape[1], H, W)
+        # Once, not per block, whatever its layout.
+        self.ref_features = ref_features.contiguous()
+        self.u, self.v = ref.pixel_axes()  # the reference grid, for each block's rays
+
+    def view_warp(self, i: int, feat: torch.Tensor) -> tuple:
+        """Source view ``i``'s features (channels-last) and ray map (:func:`ray_map`)."""
+        # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
+        # faster on CPU, same values.
+        feat = feat.contiguous(memory_format=torch.channels_last)
+        return (feat, *ray_map(self.ref, self.srcs.view(i), self.d_all.dtype, normalized=True))
+
+    def empty_sums(self, h: int, w: int) -> tuple:
+        """Uninitialised ``(total, squares, count)`` of ``h x w`` pixels (no count when every
+        view counts)."""
+        B, C, M = self.shape[:3]
+        dtype, dev = self.ref_features.dtype, self.ref_features.device
+        shape = (B, C, M, h, w)
+        return (torch.empty(shape, dtype=dtype, device=dev),
+                torch.empty(shape, dtype=dtype, device=dev),
+                None if self.opts.count_all_views
+                else torch.empty((B, 1) + shape[2:], dtype=dtype, device=dev))
+
+    def accumulate(self, warp: tuple, rows: tuple[int, int], cols: tuple[int, int],
+                   first: bool, last: bool, sums: tuple, inplace: bool) -> tuple:
+        """Add one source view (``warp``: :meth:`view_warp`) to the sums
+        ``(total, squares, count)`` of pixels ``rows x cols``; the last view leaves the
+        variance in ``squares``. Returns the sums (new tensors for the first view unless
+        ``inplace``)."""
+        opts, dtype, N = self.opts, self.ref_features.dtype, self.N
+        (r0, r1), (c0, c1) = rows, cols
         feat, A, offset, to_grid = warp
         # This block's rays only: no view's rays for the whole grid are held.
         warped, valid = sample_along_rays(
-            feat, grid_rays(A, u, v[r0:r1], to_grid), offset, d_all[:, :, r0:r1],
+            feat, grid_rays(A, self.u[c0:c1], self.v[r0:r1], to_grid), offset,
+            self.d_all[:, :, r0:r1, c0:c1],
             align_corners=not opts.released_sampling,
             zero_outside=not opts.count_all_views,
         )
         seen = None if opts.count_all_views else valid.unsqueeze(1).to(dtype)
         t, q, c = sums
         if first:  # the reference is counted once, with the first view
-            rf = ref_features[:, :, None, r0:r1]
+            rf = self.ref_features[:, :, None, r0:r1, c0:c1]
             rsq = rf * rf
             # The released code squares the reference in place before summing.
             base = rsq if opts.squared_reference_mean else rf
@@ -227,63 +292,128 @@ def variance_cost_volume(
                 q = q if opts.squared_reference_mean else q.clamp_min(0)
         return t, q, c
 
-    def empty_sums(n: int) -> tuple:
-        """Uninitialised ``(total, squares, count)`` of ``n`` rows (no count when every view
-        counts)."""
-        shape = (B, C, M, n, W)
-        return (torch.empty(shape, dtype=dtype, device=dev),
-                torch.empty(shape, dtype=dtype, device=dev),
-                None if opts.count_all_views
-                else torch.empty((B, 1) + shape[2:], dtype=dtype, device=dev))
 
-    def view_warp(i: int, feat: torch.Tensor) -> tuple:
-        # grid_sample reads a pixel's channels from one cache line in channels_last: ~2.5x
-        # faster on CPU, same values.
-        feat = feat.contiguous(memory_format=torch.channels_last)
-        return (feat, *ray_map(ref, srcs.view(i), d_all.dtype, normalized=True))
+class VarianceRows:
+    """A variance cost volume (:func:`variance_cost_volume`, every view in memory) that is
+    computed where it is read: any window of rows and columns, without the rest.
 
-    if inplace and isinstance(src_features, (torch.Tensor, Sequence)):
-        # Every view is in memory: each block of rows takes all views in turn in block-sized
-        # sums and writes its variance once, so no volume-sized sums exist beside the result.
-        warps = [view_warp(i, f) for i, f in enumerate(source_views(src_features, B, C, srcs))]
-        # The result in channels_last_3d, the layout the fast regulariser reads (its chunks
-        # are then plain copies); each block is transposed once, while it is in the cache.
-        out = torch.empty(B, C, M, H, W, dtype=dtype, device=dev,
-                          memory_format=torch.channels_last_3d)
+    A consumer that reads the volume in chunks of rows (the fast regulariser's windows,
+    :func:`~cvptools.engine.regularize_folded`) then never holds the whole ``(B, C, M, H, W)``
+    volume; the source features stay referenced instead. Each pixel's value is that of
+    :func:`variance_cost_volume` bit for bit: the same operations per element, in blocks of
+    about :data:`WARP_CHUNK_SAMPLES` samples. Autograd must be off.
 
-        def rows_block(r0: int) -> None:
-            r1 = min(H, r0 + rows)
-            sums = empty_sums(r1 - r0)
-            for i, warp in enumerate(warps):
-                sums = accumulate(warp, r0, r1, i == 0, i == N - 1, sums)
-            out[:, :, :, r0:r1].copy_(sums[1])
+    Args:
+        ref_features: ``(B, C, H, W)`` reference features.
+        src_features: ``(B, N, C, H_s, W_s)`` source features or a sequence of ``N``
+            ``(B, C, H_s, W_s)`` tensors (N >= 1), in the order of ``srcs``.
+        ref: reference cameras ``(B,)`` of image size ``(H, W)``.
+        srcs: source cameras ``(B, N)`` of image size ``(H_s, W_s)``.
+        depth_hypotheses: ``(B, M)`` plane depths or ``(B, M, H, W)`` per-pixel depths.
+        options: :class:`VarianceOptions` (default: the paper's variance).
+        run_blocks: how :meth:`volume` runs its blocks of rows (:data:`BlockRunner`).
 
-        for_each_block(rows_block, range(0, H, rows), run_blocks)  # disjoint rows of out
+    Attributes:
+        shape: ``(B, C, M, h, w)`` of this window (the whole volume unless made by
+            :meth:`window`).
+        dtype: the features' dtype, in which the volume is computed.
+        device: their device.
+
+    Raises:
+        ValueError: shapes as :func:`variance_cost_volume`'s, no source view, or
+            ``src_features`` neither a tensor nor a sequence.
+        RuntimeError: autograd on, or a graph exporter recording.
+    """
+
+    def __init__(
+        self,
+        ref_features: torch.Tensor,
+        src_features: torch.Tensor | Sequence[torch.Tensor],
+        ref: Camera,
+        srcs: Camera,
+        depth_hypotheses: torch.Tensor,
+        options: VarianceOptions | None = None,
+        run_blocks: BlockRunner | None = None,
+    ) -> None:
+        if not isinstance(src_features, (torch.Tensor, Sequence)):
+            raise ValueError("src_features must be a tensor or a sequence of tensors (every "
+                             f"view in memory), got {type(src_features).__name__}")
+        self._setup(_Variance(ref_features, src_features, ref, srcs, depth_hypotheses, options),
+                    src_features, run_blocks)
+
+    @classmethod
+    def _of(cls, var: _Variance, src_features: torch.Tensor | Sequence[torch.Tensor],
+            run_blocks: BlockRunner | None) -> VarianceRows:
+        """From inputs :class:`_Variance` has checked already."""
+        out = object.__new__(cls)
+        out._setup(var, src_features, run_blocks)
         return out
 
-    # Views streamed: running sums over the volume, preallocated and filled block by block
-    # without autograd; with autograd, the first view's tensors (one block), updated in place
-    # where autograd allows.
-    sums = empty_sums(H) if inplace else (None, None, None)
+    def _setup(self, var: _Variance, src_features: torch.Tensor | Sequence[torch.Tensor],
+               run_blocks: BlockRunner | None) -> None:
+        if torch.is_grad_enabled() or is_tracing():
+            raise RuntimeError("VarianceRows computes without autograd: use "
+                               "torch.no_grad() or variance_cost_volume")
+        if var.N == 0:
+            raise ValueError("VarianceRows needs at least one source view")
+        B, C = var.shape[:2]
+        self._var = var
+        self._warps = [var.view_warp(i, f)
+                       for i, f in enumerate(source_views(src_features, B, C, var.srcs))]
+        self._origin = (0, 0)
+        self.shape = tuple(var.shape)
+        self.dtype, self.device = var.ref_features.dtype, var.ref_features.device
+        self.run_blocks = run_blocks
 
-    def view_block(r0: int, warp: tuple, first: bool, last: bool) -> None:
-        nonlocal sums
-        r1 = min(H, r0 + rows)
-        if inplace:  # this block's rows of the sums
-            accumulate(warp, r0, r1, first, last,
-                       tuple(None if a is None else a[:, :, :, r0:r1] for a in sums))
-        else:
-            sums = accumulate(warp, r0, r1, first, last, sums)
+    def window(self, rows: tuple[int, int], cols: tuple[int, int]) -> VarianceRows:
+        """The window ``[rows[0], rows[1]) x [cols[0], cols[1])`` of this volume, as a
+        :class:`VarianceRows` sharing its features (nothing is computed)."""
+        H, W = self.shape[-2:]
+        (r0, r1), (c0, c1) = rows, cols
+        if not (0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W):
+            raise ValueError(f"window rows {rows} and cols {cols} must lie inside ({H}, {W})")
+        out = object.__new__(VarianceRows)
+        out.__dict__.update(self.__dict__)
+        out._origin = (self._origin[0] + r0, self._origin[1] + c0)
+        out.shape = self.shape[:3] + (r1 - r0, c1 - c0)
+        return out
 
-    i = -1  # no enumerate(): its reused result tuple would keep the last view alive
-    for feat in source_views(src_features, B, C, srcs):
-        i += 1
-        block = functools.partial(view_block, warp=view_warp(i, feat), first=i == 0,
-                                  last=i == N - 1)
-        del feat
-        for_each_block(block, range(0, H, rows), run_blocks)  # disjoint rows of the sums
-        del block
-    return sums[1]
+    def fill(self, out: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
+        """Write rows ``[r0, r1)`` of this window (all its columns) into ``out``
+        ``(B, C, M, r1 - r0, w)`` (any dtype and layout; the values are converted as
+        ``copy_`` does), in blocks of rows computed in the calling thread. Returns ``out``."""
+        B, C, M, h, w = self.shape
+        if not 0 <= r0 < r1 <= h:
+            raise ValueError(f"rows [{r0}, {r1}) must lie inside the window's {h}")
+        check_shape(out, "out", (B, C, M, r1 - r0, w))
+        step = _rows_per_block(B, M, h, w)
+        y, x = self._origin
+        cols = (x, x + w)
+        n = len(self._warps)
+        for a in range(r0, r1, step):
+            b = min(r1, a + step)
+            sums = self._var.empty_sums(b - a, w)
+            for i, warp in enumerate(self._warps):
+                sums = self._var.accumulate(warp, (y + a, y + b), cols, i == 0, i == n - 1,
+                                            sums, True)
+            out.narrow(-2, a - r0, b - a).copy_(sums[1])
+        return out
+
+    def volume(self) -> torch.Tensor:
+        """This window's whole volume ``(B, C, M, h, w)`` in ``channels_last_3d`` memory (the
+        layout the fast regulariser reads), its blocks of rows run by ``run_blocks``; each
+        block is transposed once, while it is in the cache."""
+        B, C, M, h, w = self.shape
+        out = torch.empty(self.shape, dtype=self.dtype, device=self.device,
+                          memory_format=torch.channels_last_3d)
+        rows = _rows_per_block(B, M, h, w)
+
+        def rows_block(r0: int) -> None:
+            r1 = min(h, r0 + rows)
+            self.fill(out[:, :, :, r0:r1], r0, r1)
+
+        for_each_block(rows_block, range(0, h, rows), run_blocks=self.run_blocks)
+        return out
 
 
 class VarianceCostVolume(nn.Module):

@@ -28,7 +28,7 @@ from cvptools.geometry.camera import Camera
 from cvptools.geometry.epipolar import SearchRange
 from cvptools.geometry.tracing import is_tracing
 from cvptools.layers.candidates import select_depth_candidates
-from cvptools.layers.cost_volume import variance_cost_volume
+from cvptools.layers.cost_volume import VarianceRows, variance_cost_volume
 from cvptools.layers.hypotheses import ResidualHypotheses, upsample_depth
 from cvptools.layers.level_stats import LevelNormStats
 from cvptools.layers.pyramid import FeatureNet, image_pyramid
@@ -112,7 +112,10 @@ class CVPMVSNet(nn.Module):
     on the engine ``config.engine`` names (:mod:`cvptools.engine`). In inference (autograd
     off) each source view's features are computed when the cost volume needs them (those of
     the ``config.selection_views`` sources the selecting upsampling scores are kept for the
-    level), so peak memory does not grow with the number of views.
+    level), so peak memory does not grow with the number of views; where the engine's
+    regulariser reads a cost volume where it needs it (:meth:`Engine.takes_cost_rows
+    <cvptools.engine.Engine.takes_cost_rows>`) the volume is a
+    :class:`~cvptools.layers.VarianceRows`, so no level's whole volume is held.
 
     In training mode the regulariser's BatchNorm normalises with each batch's statistics
     (updating the running averages, as released) unless :attr:`train_level_stats` is True:
@@ -192,7 +195,8 @@ class CVPMVSNet(nn.Module):
         return f.to(_work_dtype(images)).view(B, V, *f.shape[1:])
 
     def _regularize(
-        self, engine: Engine, cost: torch.Tensor, low_precision: bool, step: int = 0,
+        self, engine: Engine, cost: torch.Tensor | VarianceRows, low_precision: bool,
+        step: int = 0,
         workers: SingleThreadWorkers | None = None,
     ) -> torch.Tensor:
         """Logits ``(B, M, H, W)`` of a cost volume of pyramid step ``step`` (0 = coarsest).
@@ -407,8 +411,16 @@ class CVPMVSNet(nn.Module):
                          else self._source_features(engine, x, lp, feats[:, 1:], hyp.shape[1],
                                                     workers))
                 engine.before_volume()
-                cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp,
-                                            opts.variance_options(), run_blocks)
+                norm = self._norm_rule()
+                if (not grad and not is_tracing() and isinstance(src_f, (torch.Tensor, list))
+                        and engine.takes_cost_rows(self.regularizer, norm == "volume",
+                                                   norm == "level")):
+                    # Computed where the regulariser reads it: no whole volume is held.
+                    cost = VarianceRows(ref_f, src_f, ref_l, srcs_l, hyp,
+                                        opts.variance_options(), run_blocks)
+                else:
+                    cost = variance_cost_volume(ref_f, src_f, ref_l, srcs_l, hyp,
+                                                opts.variance_options(), run_blocks)
                 passes = cfg.propagation_passes if select else 0
                 del x, src_f, feats
                 if not passes:

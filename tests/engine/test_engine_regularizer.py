@@ -8,14 +8,14 @@ import math
 
 import pytest
 import torch
-from engine_nets import plain, regularizer
+from engine_nets import cost_rows, plain, regularizer
 
 import cvptools.engine.regularizer as reg
 from cvptools.engine import FastEngine, PlainEngine
 from cvptools.engine import fastconv as fc
 from cvptools.engine import workers as wk
 from cvptools.engine.tiling import plan_split
-from cvptools.layers import CostRegularization3D, FeatureNet
+from cvptools.layers import CostRegularization3D, FeatureNet, VarianceRows
 
 
 @pytest.mark.parametrize("channels_last", [True, False])
@@ -411,3 +411,65 @@ def test_split_halo_share_is_checked():
             FastEngine(split_halo_share=bad)
     FastEngine(split_halo_share=None)
     FastEngine(split_halo_share=0)
+
+
+@needs_workers
+@pytest.mark.parametrize("chunk_rows", [None, 8])
+def test_regularizer_reads_variance_rows_where_it_needs_them(monkeypatch, chunk_rows):
+    """A :class:`~cvptools.layers.VarianceRows` split over workers: each window computes its
+    own rows (whole, or chunk by chunk with the rows a chunk shares with the one before it
+    copied, not computed again) and the whole volume is never made; the logits are the
+    volume's bit for bit. Unsplit, its whole volume is made once, on its runner."""
+    net = regularizer(7)
+    with torch.no_grad():
+        rows, vol = cost_rows(46, 84)
+    chunk = None if chunk_rows is None else (chunk_rows + 6) * 4 * 84 * 16 * 4
+    filled, volumes = [], []
+    fill, volume = VarianceRows.fill, VarianceRows.volume
+
+    def spy_fill(self, out, r0, r1):
+        filled.append(r1 - r0)
+        return fill(self, out, r0, r1)
+
+    def spy_volume(self):
+        volumes.append(self.shape)
+        return volume(self)
+
+    monkeypatch.setattr(VarianceRows, "fill", spy_fill)
+    monkeypatch.setattr(VarianceRows, "volume", spy_volume)
+    split = FastEngine(split_halo_share=10.0, chunk_bytes=chunk, chunk_min_rows=2)
+    whole = FastEngine(chunk_bytes=chunk, chunk_min_rows=2)
+    windows = reg.split_windows(net, vol.shape, 2, 10.0)
+    with torch.no_grad(), wk.SingleThreadWorkers(2) as pool:
+        assert split.takes_cost_rows(net)
+        want = split.regularize(net, vol, workers=pool)
+        assert torch.equal(split.regularize(net, rows, workers=pool), want)
+        assert not volumes
+        assert sum(filled) == sum(y1 - y0 for (y0, y1, _, _), _ in windows)
+        assert len(filled) > len(windows) if chunk_rows else len(filled) == len(windows)
+        filled.clear()
+        assert torch.equal(whole.regularize(net, rows, workers=pool),
+                           whole.regularize(net, vol, workers=pool))
+        assert volumes == [vol.shape]
+        torch.testing.assert_close(want, plain(net, vol), rtol=0,
+                                   atol=1e-5 * float(want.abs().max()))
+
+
+def test_only_folded_fast_paths_take_cost_rows():
+    """Per-volume statistics, training mode, autograd and the plain engine make the whole
+    volume of a :class:`~cvptools.layers.VarianceRows` first, with the same logits."""
+    net = regularizer(8)
+    with torch.no_grad():
+        rows, vol = cost_rows(20, 24)
+        assert FastEngine().takes_cost_rows(net)
+        assert FastEngine().takes_cost_rows(net, fixed_stats=True)
+        assert not FastEngine().takes_cost_rows(net, volume_stats=True)
+        assert not PlainEngine().takes_cost_rows(net)
+        assert torch.equal(PlainEngine().regularize(net, rows), plain(net, vol))
+        assert torch.equal(FastEngine().regularize(net, rows, volume_stats=True),
+                           FastEngine().regularize(net, vol, volume_stats=True))
+        with pytest.raises(ValueError, match="cost"):
+            FastEngine().regularize(net, rows.window((0, 19), (0, 24)))  # odd height
+    with torch.enable_grad():
+        assert not FastEngine().takes_cost_rows(net)
+    assert not FastEngine().takes_cost_rows(net.train())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 
 import pytest
@@ -11,7 +12,7 @@ from cvp_scenes import calibrate, plane_sample
 import cvptools.engine
 import cvptools.models.cvp as cvp_module
 from cvptools.engine import FastEngine, PlainEngine, tiling
-from cvptools.models import CVPConfig, CVPMVSNet
+from cvptools.models import CVPConfig, CVPMVSNet, calibrate_level_stats
 
 
 def _args(s):
@@ -204,7 +205,7 @@ def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sum
     the streamed forward's bit for bit."""
     V, F = 6, 4  # 5 F = 20 floats a pixel
     s = plane_sample(views=V, height=16, width=20)
-    inner = cvp_module.variance_cost_volume
+    inner, inner_rows = cvp_module.variance_cost_volume, cvp_module.VarianceRows
     out = {}
     for at_once in (False, True):
         _use_engine(monkeypatch, FastEngine(views_at_once=at_once))
@@ -218,10 +219,16 @@ def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sum
                 sources.append(type(src_f).__name__)
                 return inner(ref_f, src_f, *args, **kwargs)
 
+            def spy_rows(ref_f, src_f, *args, sources=sources, **kwargs):
+                sources.append(type(src_f).__name__)
+                return inner_rows(ref_f, src_f, *args, **kwargs)
+
             monkeypatch.setattr(cvp_module, "variance_cost_volume", spy)
+            monkeypatch.setattr(cvp_module, "VarianceRows", spy_rows)
             with torch.no_grad():
                 out[at_once, residual] = net(*_args(s))
             monkeypatch.setattr(cvp_module, "variance_cost_volume", inner)
+            monkeypatch.setattr(cvp_module, "VarianceRows", inner_rows)
             # coarsest level (8 planes) first, then the residual level
             want = (["list", "list" if residual > 2 else "generator"] if at_once
                     else ["generator", "generator"])
@@ -229,3 +236,45 @@ def test_sources_at_once_where_their_features_take_less_memory_than_streamed_sum
     for residual in (8, 4, 2):
         for a, b in zip(out[True, residual].depths, out[False, residual].depths):
             assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("norm_stats", ["running", "level", "volume"])
+def test_the_regulariser_reads_the_cost_where_it_needs_it(monkeypatch, norm_stats):
+    """With the fast engine's folded regulariser, inference hands it each level's cost as a
+    :class:`~cvptools.layers.VarianceRows` (split over two workers here, so the finest
+    volume is never made whole); per-volume statistics get the volume. The depth and logits
+    are those of an engine that takes the volume, bit for bit."""
+    from cvptools.engine import workers as wk
+
+    if not wk.worker_support()[0]:
+        pytest.skip(f"no single-threaded workers: {wk.worker_support()[1]}")
+
+    @dataclasses.dataclass(frozen=True)
+    class VolumeFirst(FastEngine):
+        def takes_cost_rows(self, *args, **kwargs):
+            return False
+
+    knobs = dict(workers=2, split_halo_share=10.0, chunk_bytes=1, chunk_min_rows=2)
+    net, s = _net_and_sample(views=4)
+    if norm_stats == "level":  # calibrated on each sample of the batch
+        calibrate_level_stats(net, [[a[b:b + 1] for a in _args(s)] for b in range(2)])
+    net = net.with_config(norm_stats=norm_stats)
+    given = []
+    regularize = FastEngine.regularize
+
+    def spy(self, regularizer, cost, *args, **kwargs):
+        given.append(type(cost).__name__)
+        return regularize(self, regularizer, cost, *args, **kwargs)
+
+    monkeypatch.setattr(FastEngine, "regularize", spy)
+    out = {}
+    for engine in (FastEngine(**knobs), VolumeFirst(**knobs)):
+        _use_engine(monkeypatch, engine)
+        given.clear()
+        with torch.no_grad():
+            out[type(engine)] = net(*_args(s))
+        lazy = type(engine) is FastEngine and norm_stats != "volume"
+        assert given == ["VarianceRows" if lazy else "Tensor"] * 2
+    a, b = out[FastEngine], out[VolumeFirst]
+    for x, y in zip(a.depths + a.logits, b.depths + b.logits):
+        assert torch.equal(x, y)
