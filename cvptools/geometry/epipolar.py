@@ -328,23 +328,28 @@ def residual_search_range(
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
     views = _as_views(srcs)
-    lowers, uppers, valids = [], [], []
+    if not views:
+        raise ValueError("srcs must hold at least one source camera")
     r = float(pixel_radius)
-    for src in views:
+    for i, src in enumerate(views):
         g, _ = _geometry_planes(depth, ref, src)
-        (lo, ok_lo), (hi, ok_hi) = _depths_at_shifts(g, [-r, r])
-        lowers.append(lo)
-        uppers.append(hi)
-        valids.append(ok_lo & ok_hi)
-    lo = torch.stack(lowers)  # (N, B, H, W)
-    hi = torch.stack(uppers)
-    ok = torch.stack(valids)
+        (lo_i, ok_lo), (hi_i, ok_hi) = _depths_at_shifts(g, [-r, r])
+        del g
+        if i == 0:  # (N, B, H, W), each view written in place: no list beside the stack
+            lo = lo_i.new_empty((len(views),) + lo_i.shape)
+            hi = hi_i.new_empty(lo.shape)
+            ok = ok_lo.new_empty(lo.shape)
+        lo[i], hi[i] = lo_i, hi_i
+        torch.logical_and(ok_lo, ok_hi, out=ok[i])
+        del lo_i, hi_i, ok_lo, ok_hi
     any_ok = ok.any(0)
     zero = 0.0
     if reduction == "mean":
         count = ok.sum(0).clamp_min(1).to(depth.dtype)
-        lower = torch.where(ok, lo, zero).sum(0) / count
-        upper = torch.where(ok, hi, zero).sum(0) / count
+        invalid = ~ok
+        # In place: the bounds of views that do not bound a pixel count 0.
+        lower = lo.masked_fill_(invalid, zero).sum(0) / count
+        upper = hi.masked_fill_(invalid, zero).sum(0) / count
     else:
         span = hi - lo
         fill = float("inf") if reduction == "min" else float("-inf")

@@ -215,8 +215,7 @@ class _Variance:
         self.d_all = check_hypotheses(depth_hypotheses, B, H, W, positive=opts.require_positive)
         self.N, self.ref, self.srcs = N, ref, srcs
         self.shape = (B, C, self.d_all.shape[1], H, W)
-        # Once, not per block, whatever its layout.
-        self.ref_features = ref_features.contiguous()
+        self.ref_features = ref_features  # as given: a VarianceRows may hold it a while
         self.u, self.v = ref.pixel_axes()  # the reference grid, for each block's rays
 
     def view_warp(self, i: int, feat: torch.Tensor) -> tuple:
@@ -256,7 +255,8 @@ class _Variance:
         seen = None if opts.count_all_views else valid.unsqueeze(1).to(dtype)
         t, q, c = sums
         if first:  # the reference is counted once, with the first view
-            rf = self.ref_features[:, :, None, r0:r1, c0:c1]
+            # Each block's rows contiguous (the sums' layout), not a copy of the whole map.
+            rf = self.ref_features[:, :, None, r0:r1, c0:c1].contiguous()
             rsq = rf * rf
             # The released code squares the reference in place before summing.
             base = rsq if opts.squared_reference_mean else rf

@@ -303,3 +303,11 @@ def test_kornia_cameras_give_identical_ranges(make_rig, reduction):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="^ref must be"):
         epipolar_geometry(depth, ref.intrinsics, cams.view(1))
+
+
+def test_residual_search_range_needs_a_source_view():
+    K = torch.eye(3).expand(1, 1, 3, 3)
+    E = torch.eye(4).expand(1, 1, 4, 4)
+    cams = Camera(K, E, 4, 6)
+    with pytest.raises(ValueError, match="at least one source"):
+        residual_search_range(torch.ones(1, 4, 6), cams.view(0), cams[:, :0])
