@@ -52,18 +52,18 @@ __all__ = [
 
 #: Convolution GFLOP per second of the bundled weights as shipped (fp32, per-level BatchNorm
 #: statistics, ``upsampling="select"``, 96 coarse planes, 5 views, 640x480: 983 GFLOP in
-#: 7.44 s per depth map, ``benchmarks/forward.py``, ``benchmarks/results_forward.json``) on 2
-#: shared vCPUs of an AMD EPYC with AVX2 only, torch 2.13; machines with AVX-512 or native
-#: bfloat16 run faster (``--gflops``).
-MEASURED_GFLOPS = 132.0
+#: 10.17 s per depth map, ``benchmarks/forward.py``, ``benchmarks/results_forward.json``) on 2
+#: shared vCPUs of an AMD EPYC with AVX2 only, torch 2.13; the host's speed varies by about
+#: 30%, and machines with AVX-512 or native bfloat16 run faster (``--gflops``).
+MEASURED_GFLOPS = 97.0
 
 #: Peak resident memory of a CPU inference with the bundled weights as shipped (fp32, fast
 #: engine, 5 views, glibc's default allocator) as a line in the input's megapixels, through
-#: the two peaks of ``benchmarks/results_forward.json``: 0.73 GiB at 640x480 and 2.40 GiB at
+#: the two peaks of ``benchmarks/results_forward.json``: 0.73 GiB at 640x480 and 1.85 GiB at
 #: 1600x1184.
-MEMORY_BASE_GIB = 0.412
+MEMORY_BASE_GIB = 0.512
 #: See :data:`MEMORY_BASE_GIB`.
-MEMORY_GIB_PER_MPX = 1.048
+MEMORY_GIB_PER_MPX = 0.709
 
 
 def _flops(module: torch.nn.Module, x: torch.Tensor) -> int:
