@@ -23,8 +23,9 @@ def plain(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 def cost_rows(height: int, width: int, planes: int = 4, sources: int = 2, seed: int = 0):
     """A :class:`~cvptools.layers.VarianceRows` of 16 channels over a ``height x width``
-    reference seen by ``sources`` translated cameras (every pixel seen by some, not all), and
-    its whole volume. Call with autograd off."""
+    reference seen by ``sources`` cameras translated along x (at 46x84 with 2 sources, 88% of
+    the samples seen by both, 4% by one, 7% by none), and its whole volume. Call with
+    autograd off."""
     g = torch.Generator().manual_seed(seed)
     V = sources + 1
     K = torch.tensor([[width * 0.8, 0, width / 2], [0, width * 0.8, height / 2], [0, 0, 1.0]])
